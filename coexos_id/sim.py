@@ -60,6 +60,18 @@ def quat_mul(a, b):
                       w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
+def _ancestor_dofs(m: mujoco.MjModel) -> list[np.ndarray]:
+    """Per body, the indices of the dofs that move it (those of the body and its ancestors)."""
+    out = []
+    for b in range(m.nbody):
+        chain = set()
+        while b > 0:
+            chain.add(b)
+            b = int(m.body_parentid[b])
+        out.append(np.flatnonzero(np.isin(m.dof_bodyid, sorted(chain))))
+    return out
+
+
 def layout_of(m: mujoco.MjModel) -> Layout:
     idx = model_lib.indices(m)
     rng = np.array([m.jnt_range[m.joint(n).id] for n in names.PASSIVE_JOINTS])
@@ -76,10 +88,21 @@ class Simulator:
     compiled rollout serves all parameter sets, participants and trials.
     """
 
-    def __init__(self, side: str = "right", sex: str = "male", substeps: int = 10, timestep: float | None = None):
+    def __init__(self, side: str = "right", sex: str = "male", substeps: int = 10, timestep: float | None = None,
+                 unroll: int | None = None):
+        """``unroll``: steps of the inner (between log samples) scan fused into one loop iteration.
+
+        On a GPU every loop iteration costs a device-host round trip for its predicate and the
+        step's kernels launch one by one, so the default there unrolls the whole interval; on a
+        CPU unrolling only multiplies the compile time, so the default is 1.  The results do not
+        depend on it.
+        """
         if substeps < 1:
             raise ValueError("substeps must be >= 1")
         self.side, self.sex, self.substeps = side, sex, substeps
+        if unroll is None:
+            unroll = 1 if jax.default_backend() == "cpu" else max(substeps - 1, 1)
+        self.unroll = int(unroll)
         self.mj = model_lib.base_model(side)
         if timestep is not None:
             if not 1e-4 <= timestep <= 5e-3:
@@ -92,6 +115,7 @@ class Simulator:
         self.dt = float(self.mj.opt.timestep)
         self.log_dt = self.dt * substeps
         self._site_body = np.asarray(self.mj.site_bodyid)
+        self._ancestor_dofs = _ancestor_dofs(self.mj)
 
     # -- state -------------------------------------------------------------
     def initial_qpos(self, q_ref0) -> jax.Array:
@@ -107,17 +131,28 @@ class Simulator:
         return qpos.at[self.idx.elbow_qpos].set(r4).at[self.idx.pronation_qpos].set(r5)
 
     # -- one step ------------------------------------------------------------
+    def _site_jacobian(self, d: mjx.Data, site: int):
+        """Point and rotation Jacobians (nv, 3) of a site, as ``mjx.jac`` computes them.
+
+        ``mjx.jac`` finds the site body's ancestors with a scan over the kinematic tree on every
+        call; the tree is static, so the dof mask is computed once here in NumPy (the four cuff
+        Jacobians were the largest part of a batched step on the GPU).
+        """
+        body = int(self._site_body[site])
+        mask = self._ancestor_dofs[body]
+        offset = d.site_xpos[site] - d.subtree_com[int(self.mj.body_rootid[body])]
+        cdof = d.cdof[mask]
+        jacp = jnp.zeros((self.mj.nv, 3), cdof.dtype).at[mask].set(cdof[:, 3:] + jnp.cross(cdof[:, :3], offset))
+        jacr = jnp.zeros((self.mj.nv, 3), cdof.dtype).at[mask].set(cdof[:, :3])
+        return jacp, jacr
+
     def snapshot(self, mx: mjx.Model, d: mjx.Data) -> Snapshot:
         """Kinematics after ``fwd_position`` in the layout the physics reads."""
         pairs = self.idx.cuff_sites
         exo_ids = np.array([a for a, _ in pairs])
         arm_ids = np.array([b for _, b in pairs])
-
-        def jac(site):
-            return mjx.jac(mx, d, d.site_xpos[site], int(self._site_body[site]))
-
-        jp_e, jr_e = zip(*(jac(int(s)) for s in exo_ids))
-        jp_a, jr_a = zip(*(jac(int(s)) for s in arm_ids))
+        jp_e, jr_e = zip(*(self._site_jacobian(d, int(s)) for s in exo_ids))
+        jp_a, jr_a = zip(*(self._site_jacobian(d, int(s)) for s in arm_ids))
         return Snapshot(qpos=d.qpos, qvel=d.qvel,
                         exo_pos=d.site_xpos[exo_ids], exo_rot=d.site_xmat[exo_ids].reshape(-1, 3, 3),
                         arm_pos=d.site_xpos[arm_ids], arm_rot=d.site_xmat[arm_ids].reshape(-1, 3, 3),
@@ -172,7 +207,7 @@ class Simulator:
                 dd, ss, _ = self.step(mx, c[0], c[1], p, cond, r[0], r[1], cfg)
                 return (dd, ss), None
 
-            (d, state), _ = jax.lax.scan(sub, (d, state), (qr[1:], qdr[1:]))
+            (d, state), _ = jax.lax.scan(sub, (d, state), (qr[1:], qdr[1:]), unroll=self.unroll)
             return (d, state), row
 
         interval = jax.checkpoint(interval)

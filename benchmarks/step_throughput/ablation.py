@@ -1,0 +1,101 @@
+"""What one batched MJX step costs, part by part: variants of the step timed in one process.
+
+Variants (each is the whole rollout of ``Simulator.rollout``, vmapped over parameter sets):
+  * ``mjx.jac``          -- the cuff Jacobians by ``mjx.jac`` (a scan over the kinematic tree
+                            per call), inner scan not unrolled: the step of session 1;
+  * ``static mask``      -- the same Jacobians from a dof mask computed once in NumPy
+                            (``Simulator._site_jacobian``; identical values);
+  * ``static + unroll``  -- and the steps between two log samples unrolled into one loop
+                            iteration (``Simulator(unroll=substeps - 1)``, the GPU default);
+  * ``MJX core only``    -- the floor: ``fwd_position/velocity/actuation/acceleration + euler``
+                            with none of our explicit forces (no springs, friction, tissue,
+                            girdle, stops), unrolled.
+
+Usage: python benchmarks/step_throughput/ablation.py [--batch 4096] [--seconds 1] [--x64]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=1.0, help="simulated seconds per rollout (1 ms steps)")
+    ap.add_argument("--batch", type=int, nargs="+", default=[4096])
+    ap.add_argument("--x64", action="store_true")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--variants", nargs="*", default=None, help="subset of the variant names")
+    args = ap.parse_args()
+
+    from coexos_id import jaxsetup
+    jaxsetup.configure(x64=args.x64)
+    from mujoco import mjx
+    from coexos_id import params, physics, protocol
+    from coexos_id.sim import Simulator
+
+    class JacSim(Simulator):
+        def _site_jacobian(self, d, site):
+            return mjx.jac(self.mx, d, d.site_xpos[site], int(self._site_body[site]))
+
+    class CoreSim(Simulator):
+        def step(self, mx, d, state, p, cond, q_ref, qd_ref, cfg):
+            d = mjx.fwd_position(mx, d)
+            d = mjx.fwd_velocity(mx, d)
+            d = mjx.fwd_actuation(mx, d)
+            d = mjx.fwd_acceleration(mx, d)
+            d = d.replace(qacc=d.qacc_smooth)
+            d = mjx.euler(mx, d)
+            zero = jnp.zeros(5, d.qvel.dtype)
+            return d, state, physics.StepForces(d.qfrc_applied, jnp.zeros_like(d.qvel), zero,
+                                                jnp.zeros((2, 3), d.qvel.dtype))
+
+    sub = 10
+    variants = {
+        "mjx.jac": JacSim(substeps=sub, unroll=1),
+        "static mask": Simulator(substeps=sub, unroll=1),
+        "static + unroll": Simulator(substeps=sub, unroll=sub - 1),
+        "MJX core only": CoreSim(substeps=sub, unroll=sub - 1),
+    }
+    if args.variants:
+        variants = {k: v for k, v in variants.items() if k in args.variants}
+    sim0 = next(iter(variants.values()))
+    p, cfg = params.default_params(), physics.default_sim_config()
+    spec = protocol.experiment("III", speed_deg_s=60.0, settle_s=0.1)
+    q, qd, _ = protocol.reference(spec, sim0.dt)
+    n = int(args.seconds / sim0.dt) // sub * sub
+    q, qd = q[:n], qd[:n]
+    cond = spec.condition()
+    dev = jax.devices()[0]
+    print(f"machine: {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
+          f"JAX {jax.__version__} on {dev.platform} ({dev.device_kind}); "
+          f"{'float64' if args.x64 else 'float32'}; {n} steps per rollout (nv={sim0.mj.nv})", flush=True)
+
+    print(f"{'variant':20s} {'batch':>6s} {'compile s':>10s} {'steps/s':>14s} {'vs mjx.jac':>11s}", flush=True)
+    base = {}
+    for b in args.batch:
+        batch_p = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), p)
+        for name, sim in variants.items():
+            fn = jax.jit(jax.vmap(sim.rollout, in_axes=(0, None, None, None, None)))
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(batch_p, cond, q, qd, cfg))
+            compile_s = time.perf_counter() - t0
+            times = []
+            for _ in range(args.repeats):
+                t = time.perf_counter()
+                jax.block_until_ready(fn(batch_p, cond, q, qd, cfg))
+                times.append(time.perf_counter() - t)
+            rate = b * n / min(times)
+            base.setdefault(b, rate if name == "mjx.jac" else None)
+            ratio = rate / base[b] if base.get(b) else float("nan")
+            print(f"{name:20s} {b:6d} {compile_s:10.1f} {rate:14,.0f} {ratio:11.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
