@@ -1,17 +1,22 @@
-"""``coexos-id demo``: the end-to-end run on the bundled data.
+"""``coexos-id demo``: the end-to-end run on the bundled data, as a new patient would go through it.
 
 1. the paper's kinematics (Eqs. 5-8) and the figures it reports;
-2. fit one participant of the bundled dataset (``datasets/bundled``) with the demo recipe
-   (``fit/demo.toml``), write params.json, the fitted MJCF and the HTML report, and compare the
-   identified values with the generator's truth;
-3. run the compensation controller for 10 s against the simulated device (emulated CiA 402
-   drives on a virtual CAN bus in front of a C-MuJoCo plant) with the identified parameters;
-4. print a summary with the paths of everything written.
+2. the new-patient fit (``fit/README.md``): the device is held at its bench calibration
+   (``datasets/bundled/bench_calibration.json``, made by ``make_bench_calibration.py`` beside it),
+   and only the participant's parameters named in ``fit/demo.toml`` are fitted to one short session
+   (Experiment I of one bundled participant) with the population's spread as a Gaussian prior --
+   ``coexos-id fit ... --prior`` exactly; params.json, the fitted MJCF and the HTML report are
+   written, and every fitted value is compared with the generator's truth and its 95 % interval;
+3. the compensation controller for 10 s against the simulated device (emulated CiA 402 drives on
+   a virtual CAN bus in front of a C-MuJoCo plant), in lock-step, with the identified parameters;
+4. a summary with the paths of everything written and the wall time of each stage
+   (also in ``DIR/timing.json``, read by ``benchmarks/demo/run.py``).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -20,17 +25,72 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 BUNDLED = ROOT / "datasets" / "bundled" / "dataset"
 TRUTH = ROOT / "datasets" / "bundled" / "truth.json"
+PRIOR = ROOT / "datasets" / "bundled" / "bench_calibration.json"
 RECIPE = ROOT / "fit" / "demo.toml"
 DEMO_TRIALS = ("I",)
 
 
+def load_prior(path: Path | str):
+    """A ``--prior`` file -> (Params, {flat name: std}), read as ``coexos-id fit --prior`` reads it."""
+    from coexos_id import params as P
+    p = P.load(path)
+    doc = json.loads(Path(path).read_text())
+    std = {n: c.get("std") for n, c in doc.get("cohort", {}).items() if isinstance(c, dict) and c.get("std")}
+    return p, std
+
+
+def truth_of(pid: str, path: Path = TRUTH) -> dict[str, float]:
+    """The generator's true values (device + participant ``pid``) {flat name: value}."""
+    doc = json.loads(Path(path).read_text())
+    flat = {n: e["value"] for n, e in doc.get("device", {}).get("parameters", {}).items()}
+    part = doc.get("participants", {}).get(pid, {})
+    flat.update({n: e["value"] for n, e in part.get("parameters", part).items() if isinstance(e, dict)})
+    return flat
+
+
+def compare(result, truth: dict[str, float], start: dict[str, float] | None = None) -> list[dict]:
+    """One row per fitted entry: start, fitted, 95 % interval, truth and whether the interval holds it."""
+    from coexos_id import params as P
+    lo, hi = result.ci95
+    rows = []
+    for j, lab in enumerate(result.layout.labels()):
+        name = lab.split("/")[-1]
+        tv = truth.get(name)
+        s = (start or {}).get(name, float("nan"))
+        row = {"label": lab, "name": name, "unit": "s" if name.startswith("offset.") else P.unit_of(name),
+               "start": float(s), "fitted": float(result.x[j]), "ci95": [float(lo[j]), float(hi[j])],
+               "truth": None if tv is None else float(tv),
+               "covered": None if tv is None else bool(lo[j] <= tv <= hi[j])}
+        if tv is not None and math.isfinite(s):
+            row["start_error"] = float(s - tv)
+            row["fitted_error"] = float(result.x[j] - tv)
+        rows.append(row)
+    return rows
+
+
+def format_table(rows: list[dict], indent: str = "") -> str:
+    head = (f"{indent}{'parameter':38s} {'unit':6s} {'start':>9s} {'fitted':>9s} {'95 % interval':>21s} "
+            f"{'truth':>9s}  in 95 %?")
+    out = [head]
+    for r in rows:
+        tv = "" if r["truth"] is None else f"{r['truth']:9.4g}"
+        cov = "-" if r["covered"] is None else ("yes" if r["covered"] else "NO")
+        out.append(f"{indent}{r['name']:38s} {r['unit']:6s} {r['start']:9.4g} {r['fitted']:9.4g} "
+                   f"[{r['ci95'][0]:9.4g}, {r['ci95'][1]:9.4g}] {tv:>9s}  {cov}")
+    return "\n".join(out)
+
+
 def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> int:
+    t_start = time.perf_counter()
+    stages: dict[str, float] = {}
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=True)
     import logging
     from coexos_id import datasets, fitting, kinematics
     from coexos_id import params as P
-    logging.basicConfig(level=logging.INFO, format="      %(message)s")
+    logging.basicConfig(level=logging.WARNING, format="      %(message)s")
+    logging.getLogger("coexos_id").setLevel(logging.INFO)      # the fit's iterations, not the bus chatter
+    stages["start-up (imports)"] = time.perf_counter() - t_start
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -40,7 +100,9 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     x0, y0, z0 = (float(v) for v in kinematics.gh_centre_mm(120.0))
     print(f"[1/3] paper kinematics (l0 = 180 mm): GH at 120 deg = ({x0:.1f}, {y0:.1f}, {z0:.1f}) mm; "
           f"Eq. 8 d3 max = {float(np.max(kinematics.passive_d3_mm(phi))):.1f} mm (paper: 106 mm)")
+    stages["kinematics"] = time.perf_counter() - t0
 
+    t0 = time.perf_counter()
     ds = datasets.load(BUNDLED)
     pid = participant or ds.manifest.participants[0].id
     trials = [t for t in fitting.raw_trials_from_dataset(ds)
@@ -48,39 +110,46 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     if not trials:
         raise SystemExit(f"demo: no Experiment {DEMO_TRIALS} trials for participant {pid} in {BUNDLED}")
     cfg = fitting.FitConfig.load(RECIPE)
-    print(f"[2/3] fitting participant {pid} from {len(trials)} trial(s) of {BUNDLED.relative_to(ROOT)} "
-          f"({RECIPE.relative_to(ROOT)}) ...", flush=True)
-    result = fitting.run_fit(trials, cfg, checkpoint=out / "fit" / "checkpoint.json")
+    prior, prior_std = load_prior(PRIOR)
+    truth = truth_of(pid)
+    print(f"[2/3] new-patient fit of participant {pid}: {len(trials)} trial(s) of {BUNDLED.relative_to(ROOT)}, "
+          f"recipe {RECIPE.relative_to(ROOT)},\n      device held at its bench calibration "
+          f"(--prior {PRIOR.relative_to(ROOT)}) ...", flush=True)
+    dev = P.to_flat(prior)
+    for n in ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n"):
+        print(f"      bench: {n} = {dev[n]:.4g} {P.unit_of(n)} (truth {truth[n]:.4g})")
+    result = fitting.run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=True,
+                             checkpoint=out / "fit" / "checkpoint.json")
+    stages["fit (compile included)"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
     paths = fitting.write_results(result, cfg, out / "fit", overwrite=True)
-    truth = _truth(pid)
+    stages["report"] = time.perf_counter() - t0
     print(f"      {result.iterations} iterations in {result.wall_time_s:.0f} s; residual RMS d3 "
           f"{result.residual_rms['d3_mm']:.2f} mm, T2 {result.residual_rms['T2_nm']:.2f} N*m")
-    print(f"      {'parameter':42s} {'start':>10s} {'fitted':>10s} {'95 % interval':>22s} {'truth':>10s}")
-    start = P.to_flat(trials[0].base)
-    lo, hi = result.ci95
-    for j, lab in enumerate(result.layout.labels()):
-        name = lab.split("/")[-1]
-        tv = truth.get(name)
-        print(f"      {name:42s} {start.get(name, float('nan')):10.4g} {result.x[j]:10.4g} "
-              f"[{lo[j]:9.4g}, {hi[j]:9.4g}] {tv if tv is None else f'{tv:10.4g}'}")
+    rows = compare(result, truth, start=P.to_flat(prior))
+    print(format_table(rows, indent="      "))
+    held = [r for r in rows if r["covered"] is not None]
+    print(f"      the truth lies in the 95 % interval for {sum(r['covered'] for r in held)} of {len(held)} parameters")
+    print("      (the intervals hold given everything the fit keeps fixed: the bench-calibrated device and the\n"
+          "      participant's measured set-up -- d0, strap positions, segment lengths, each measured to a few mm;\n"
+          "      what those errors move, the fitted values absorb: see benchmarks/demo/README.md)")
 
-    print(f"[3/3] compensation controller, {control_s:g} s against the simulated device ...", flush=True)
+    t0 = time.perf_counter()
+    print(f"[3/3] compensation controller, {control_s:g} s against the simulated device (lock-step) ...", flush=True)
     ctrl = _control(paths[f"participant {pid}"], out / "control", control_s)
-    print(f"== done in {time.perf_counter() - t0:.0f} s ==")
+    stages["controller"] = time.perf_counter() - t0
+    total = time.perf_counter() - t_start
+    print(f"== done in {total:.0f} s ==")
+    print("stages: " + ", ".join(f"{k} {v:.0f} s" for k, v in stages.items()))
     print(f"fit results:   {paths['params']}")
     print(f"fit report:    {paths['report']}")
     print(f"fitted MJCF:   {paths['mjcf']}")
     for k, v in ctrl.items():
         print(f"{k + ':':14s} {v}")
+    P.write_json_atomic(out / "timing.json", {"stages_s": stages, "total_s": total, "participant": pid,
+                                              "fit_iterations": result.iterations, "parameters": rows})
     return 0
-
-
-def _truth(pid: str) -> dict[str, float]:
-    doc = json.loads(TRUTH.read_text())
-    flat = {n: e["value"] for n, e in doc.get("device", {}).get("parameters", {}).items()}
-    part = doc.get("participants", {}).get(pid, {})
-    flat.update({n: e["value"] for n, e in part.get("parameters", part).items() if isinstance(e, dict)})
-    return flat
 
 
 def _control(params_file: Path, out_dir: Path, seconds: float) -> dict[str, str]:
