@@ -18,6 +18,13 @@ Residuals of a trial: simulated minus measured d1-d3 [m] and T1-T5 [N*m],
 each divided by its noise level, at the measured sample times shifted by the
 trial's channel delays (``offset.draw_wire_s``, ``offset.torque_s``):
 a channel that lags by ``tau`` shows at time ``t`` what happened at ``t - tau``.
+The drives follow the measured angles plus the feed-forward of their PD loop's
+tracking error (:func:`drive_feedforward_basis`), so that the simulated joints do
+not lag the measured ones.
+
+Uncertainty: :func:`covariance` (``s^2 (J^T J)^-1``, white residuals) and
+:func:`covariance_hac` (Newey-West sandwich over time, for residuals that are
+smooth in time); fit/README.md, "Uncertainty", says why the second is the default.
 """
 
 from __future__ import annotations
@@ -54,6 +61,8 @@ class TrialData:
     d_weight: jax.Array       # (M, 3) 1/sigma, 0 where absent or padded
     t_weight: jax.Array       # (M, 5)
     base: P.Params            # the trial's participant's fixed parameters (anthropometrics, set-up)
+    ff_e: jax.Array | None = None    # (4, T_sim, 5) drive feed-forward basis (see ``drive_feedforward_basis``)
+    ff_ed: jax.Array | None = None   # (4, T_sim, 5) its time derivative
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +147,47 @@ def _interp(t_query, t_grid, values):
     return values[i] * (1 - w) + values[i + 1] * w
 
 
+def drive_feedforward_basis(q, qd, qdd, torque_nm, armature_kg_m2, cfg: SimConfig, dt: float):
+    """Tracking-error basis that makes the simulated drives follow the *measured* angles.
+
+    The simulated drives are PD loops (``cfg.kp/kd``) on a reference.  Driven with
+    the measured angles as the reference, the simulation lags them by the loop's
+    tracking error ``e`` with ``kp e + kd e' = tau_pd`` (about 1 mrad on R2 for
+    5 N*m): a deterministic model error that biased every identified parameter
+    (fit/README.md, "Uncertainty").  The PD torque the real motion needed follows
+    from the measured output torque, the drive model and the measured motion,
+    ``tau_pd = T + viscous w + armature a + (coulomb + stribeck exp(-(w/w_s)^2)) tanh(w/w_eps)``,
+    which is linear in the drive parameters: ``e = E0 + viscous E1 + coulomb E2 + stribeck E3``
+    with ``E_k`` the loop's response (implicit Euler, ``e(0) = 0``) to the basis signals.
+    ``q, qd, qdd, torque_nm``: (T, 5) at the simulation step ``dt``; returns
+    ``(E (4, T, 5), E' (4, T, 5))`` (NumPy).  :func:`drive_reference` combines them.
+    """
+    kp = np.asarray(cfg.kp_nm_per_rad, float)
+    kd = np.asarray(cfg.kd_nm_s_per_rad, float)
+    w_eps, w_s = float(cfg.drive_w_eps_rad_s), float(cfg.drive_w_stribeck_rad_s)
+    th = np.tanh(qd / w_eps)
+    x = np.stack([torque_nm + np.asarray(armature_kg_m2) * qdd, qd, th, np.exp(-((qd / w_s) ** 2)) * th])
+    a = (kd / dt) / (kp + kd / dt)
+    b = 1.0 / (kp + kd / dt)
+    e = np.zeros_like(x)
+    prev = np.zeros(x.shape[::2])
+    for k in range(x.shape[1]):           # (4, 5) per step: cheap next to one simulated step
+        prev = a * prev + b * x[:, k]
+        e[:, k] = prev
+    ed = (x - kp * e) / kd                 # exact for the loop: kp e + kd e' = x
+    return e, ed
+
+
+def drive_reference(trial: TrialData, p: P.Params):
+    """Reference of the simulated drives: measured angles plus the feed-forward tracking error. Traceable."""
+    if trial.ff_e is None:
+        return trial.q_ref, trial.qd_ref
+    dr = p.device.drives
+    coef = jnp.stack([jnp.ones_like(dr.coulomb_nm), dr.viscous_nm_s_per_rad, dr.coulomb_nm, dr.stribeck_nm])
+    return (trial.q_ref + jnp.einsum("kj,ktj->tj", coef, trial.ff_e),
+            trial.qd_ref + jnp.einsum("kj,ktj->tj", coef, trial.ff_ed))
+
+
 def make_trial_residual(sim: Simulator, layout: FitLayout, cfg: SimConfig):
     """``residual(u_trial, trial) -> (M*8,)`` for one trial; pure, jit/vmap/jacfwd-able.
 
@@ -153,7 +203,8 @@ def make_trial_residual(sim: Simulator, layout: FitLayout, cfg: SimConfig):
     def residual(u, trial: TrialData):
         x = to_physical(u, lo, hi)
         p = P.with_values(trial.base, model_names, x[model_pos])
-        traj = sim.rollout(p, trial.cond, trial.q_ref, trial.qd_ref, cfg)
+        q_ref, qd_ref = drive_reference(trial, p)
+        traj = sim.rollout(p, trial.cond, q_ref, qd_ref, cfg)
         tau_d = x[off_pos["offset.draw_wire_s"]] if "offset.draw_wire_s" in off_pos else 0.0
         tau_t = x[off_pos["offset.torque_s"]] if "offset.torque_s" in off_pos else 0.0
         d_sim = _interp(trial.t_meas - tau_d, traj.time_s, traj.qpos[:, slider_q])
@@ -252,6 +303,81 @@ def covariance(J: np.ndarray, r: np.ndarray, n_params: int) -> tuple[np.ndarray,
     except np.linalg.LinAlgError:
         cov = np.linalg.pinv(JtJ)
     return cov * s2, s2
+
+
+def time_scores(J: np.ndarray, r: np.ndarray, n_trials: int, m: int) -> np.ndarray:
+    """Per-sample contributions ``J_t^T r_t`` to the gradient, (n_trials, m, n).
+
+    Rows are laid out as :func:`make_trial_residual` writes them, trial after
+    trial: ``m`` samples x 3 displacements, then ``m`` x 5 torques; rows after
+    the trials' (prior rows) are ignored here.  The channels of one sample are
+    summed, so correlations between channels at equal times are kept.
+    """
+    R = 8 * m
+    g = J[: n_trials * R].reshape(n_trials, R, -1) * r[: n_trials * R].reshape(n_trials, R, 1)
+    return (g[:, : 3 * m].reshape(n_trials, m, 3, -1).sum(2)
+            + g[:, 3 * m:].reshape(n_trials, m, 5, -1).sum(2))
+
+
+def hac_bandwidth(scores: np.ndarray, max_lag: int | None = None) -> int:
+    """Bartlett-kernel bandwidth from an AR(1) fit of each score series (Andrews 1991, eq. 6.4).
+
+    ``scores``: (n_trials, m, n).  Residuals of a simulation model that misses
+    something are smooth in time (lag-1 autocorrelation 0.9-0.99 seen in the
+    recovery tests), so the fixed rule-of-thumb lag ``4 (m/100)^(2/9)`` would
+    undercount them badly; the plug-in rule grows with the autocorrelation.
+    """
+    n_t, m, n = scores.shape
+    max_lag = max_lag or max(1, m // 2)
+    num = den = 0.0
+    for j in range(n):
+        x, y = scores[:, 1:, j].ravel(), scores[:, :-1, j].ravel()
+        yy = float(y @ y)
+        if yy <= 0:
+            continue
+        rho = float(np.clip((x @ y) / yy, -0.99, 0.99))
+        s2 = float(np.mean((x - rho * y) ** 2))
+        num += 4 * rho**2 * s2**2 / ((1 - rho) ** 6 * (1 + rho) ** 2)
+        den += s2**2 / (1 - rho) ** 4
+    if den <= 0:
+        return 0
+    alpha = num / den
+    return int(min(max_lag, np.floor(1.1447 * (alpha * m) ** (1.0 / 3.0))))
+
+
+def covariance_hac(J: np.ndarray, r: np.ndarray, n_trials: int, m: int, bandwidth: int | None = None,
+                   ) -> tuple[np.ndarray, dict]:
+    """Sandwich covariance of ``u`` robust to residuals correlated in time (Newey-West, Bartlett kernel).
+
+    ``cov = H^-1 Omega H^-1`` with ``H = J^T J`` and ``Omega`` the long-run
+    variance of the per-sample scores (:func:`time_scores`), summed over trials
+    (trials are independent recordings).  Prior rows (after the trials') count
+    with their nominal variance ``J_p^T J_p``.  With white residuals of the
+    assumed noise level this equals :func:`covariance`; with smooth residuals
+    (model error, unmodelled delays, resampling) it is wider by the factor the
+    autocorrelation calls for.  Returns ``(cov, info)``; ``info`` has the
+    bandwidth and the variance inflation against :func:`covariance` per parameter.
+    """
+    n = J.shape[1]
+    S = time_scores(J, r, n_trials, m)
+    L = hac_bandwidth(S) if bandwidth is None else int(bandwidth)
+    omega = np.einsum("tki,tkj->ij", S, S)
+    for lag in range(1, min(L, m - 1) + 1):
+        w = 1.0 - lag / (L + 1.0)
+        G = np.einsum("tki,tkj->ij", S[:, lag:], S[:, :-lag])
+        omega += w * (G + G.T)
+    Jp = J[n_trials * 8 * m:]
+    omega += Jp.T @ Jp
+    H = J.T @ J
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        Hi = np.linalg.pinv(H)
+    cov = Hi @ omega @ Hi
+    cov = 0.5 * (cov + cov.T)
+    gn, _ = covariance(J, r, n)
+    infl = np.sqrt(np.diag(cov) / np.maximum(np.diag(gn), 1e-300))
+    return cov, {"bandwidth": L, "sd_inflation": infl}
 
 
 def confidence_intervals(u: np.ndarray, cov: np.ndarray, lo: np.ndarray, hi: np.ndarray, z: float = 1.959964):

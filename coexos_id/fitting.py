@@ -22,7 +22,7 @@ from scipy.signal import savgol_filter
 
 from coexos_id import fit as F
 from coexos_id import params as P
-from coexos_id.physics import Condition, default_sim_config
+from coexos_id.physics import Condition, SimConfig, default_sim_config
 from coexos_id.sim import Simulator
 
 log = logging.getLogger("coexos_id.fit")
@@ -54,6 +54,11 @@ class FitConfig:
     prior_relative_std: float = 0.0      # > 0: weak prior around the start values (MAP), relative width
     jacobian: str = "auto"               # "vmap" (GPU), "loop" (CPU: one compiled JVP per column), "auto"
     max_trial_s: float = 60.0
+    drive_feedforward: bool = True       # drives follow the measured angles (tracking-error feed-forward)
+    max_step: float = 0.5                # largest LM step per unknown, unconstrained units (0: none)
+    fd_step: float = 1e-2                # central-difference step where the exact Jacobian explodes (0: never)
+    jacobian_blowup: float = 1e3         # ... i.e. a column grows past this factor of its start value
+    intervals: str = "hac"               # "hac": Newey-West sandwich; "gauss-newton": s^2 (J^T J)^-1
 
     @classmethod
     def load(cls, path: Path | str) -> "FitConfig":
@@ -80,6 +85,8 @@ class FitConfig:
                 raise FitError(f"{path}: [fit] {k} must be an integer, got {v!r}")
             elif "float" in str(want) and not isinstance(v, (int, float)):
                 raise FitError(f"{path}: [fit] {k} must be a number, got {v!r}")
+            elif k == "intervals" and v not in ("hac", "gauss-newton"):
+                raise FitError(f"{path}: [fit] intervals must be 'hac' or 'gauss-newton', got {v!r}")
             elif k == "jacobian" and v not in ("auto", "vmap", "loop"):
                 raise FitError(f"{path}: [fit] jacobian must be 'auto', 'vmap' or 'loop', got {v!r}")
             elif "bool" in str(want) and not isinstance(v, bool):
@@ -137,8 +144,14 @@ def raw_trials_from_dataset(ds) -> list[RawTrial]:
     return out
 
 
-def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: P.Params) -> tuple[F.TrialData, int]:
-    """Measured channels -> reference for the drives and weighted targets (NumPy, unpadded)."""
+def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: P.Params,
+            feedforward: SimConfig | None = None) -> tuple[F.TrialData, int]:
+    """Measured channels -> reference for the drives and weighted targets (NumPy, unpadded).
+
+    ``feedforward``: the fit's simulation settings; with it the drives' reference
+    carries the tracking-error feed-forward of ``fit.drive_feedforward_basis`` so
+    that the simulated joints follow the measured angles instead of lagging them.
+    """
     c = raw.columns
     t = np.asarray(c["time_s"], float)
     t = t - t[0]
@@ -152,13 +165,21 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: P.Params) -
     q = np.stack([np.interp(t_sim, t, angles[:, j]) for j in range(5)], axis=1)
     # The encoders are quantised: smooth before differentiating (window ~50 ms, cubic).
     win = max(5, int(round(0.05 / sim.dt)) | 1)
-    q = savgol_filter(q, win, 3, axis=0, mode="interp")
+    q_raw = q
+    q = savgol_filter(q_raw, win, 3, axis=0, mode="interp")
     qd = np.gradient(q, sim.dt, axis=0)
     d = np.stack([c[k] for k in F.CHANNELS_D], axis=1)
     tq = np.stack([c[k] for k in F.CHANNELS_T], axis=1)
     fixed = base if raw.base is None else P.Params(base.device, raw.base.participant)
+    ff_e = ff_ed = None
+    if feedforward is not None:
+        qdd = savgol_filter(q_raw, win, 3, deriv=2, delta=sim.dt, axis=0, mode="interp")
+        tq_sim = np.stack([np.interp(t_sim, t, tq[:, j]) for j in range(5)], axis=1)
+        ff_e, ff_ed = F.drive_feedforward_basis(q, qd, qdd, tq_sim, np.asarray(fixed.device.drives.armature_kg_m2),
+                                                feedforward, sim.dt)
     return F.TrialData(Condition(np.asarray(raw.lock, float), np.asarray(raw.strapped, float)), q, qd, t,
-                       d, tq, np.ones_like(d), np.ones_like(tq), jax.tree.map(np.asarray, fixed)), n_sim
+                       d, tq, np.ones_like(d), np.ones_like(tq), jax.tree.map(np.asarray, fixed),
+                       ff_e, ff_ed), n_sim
 
 
 def pad_batch(trials: list[F.TrialData], n_sims: list[int], cfg: FitConfig) -> F.TrialData:
@@ -172,9 +193,13 @@ def pad_batch(trials: list[F.TrialData], n_sims: list[int], cfg: FitConfig) -> F
         qd = np.concatenate([tr.qd_ref, np.zeros((ps, 5))])
         pad = lambda a: np.concatenate([a, np.zeros((pm,) + a.shape[1:])])
         t_meas = np.concatenate([tr.t_meas, np.full(pm, tr.t_meas[-1])])
+        ff = {}
+        if tr.ff_e is not None:     # past the end: no tracking error (the reference holds still)
+            ff = {"ff_e": np.concatenate([tr.ff_e, np.zeros((4, ps, 5))], 1),
+                  "ff_ed": np.concatenate([tr.ff_ed, np.zeros((4, ps, 5))], 1)}
         out.append(F.TrialData(tr.cond, q, qd, t_meas, pad(tr.d_meas), pad(tr.t2_meas),
                                pad(tr.d_weight) / cfg.displacement_noise_m, pad(tr.t_weight) / cfg.torque_noise_nm,
-                               tr.base))
+                               tr.base, **ff))
     return jax.tree.map(lambda *x: np.stack(x), *out)
 
 
@@ -199,6 +224,7 @@ class FitResult:
     params_by_participant: dict[str, P.Params]
     residuals_by_trial: np.ndarray
     trials: list[RawTrial]
+    uncertainty: dict = dataclasses.field(default_factory=dict)   # how the intervals were made (see fit/README.md)
 
 
 def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = None,
@@ -227,9 +253,10 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     layout = F.FitLayout(device_names, part_names, participants, trial_names, tuple(ids),
                          tuple(t.participant for t in trials))
     sim = sim or Simulator("right", "male", cfg.substeps, timestep=cfg.timestep_s)
-    prepared = [prepare(t, sim, cfg.max_trial_s, base) for t in trials]
+    sim_cfg = default_sim_config()
+    prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.drive_feedforward else None) for t in trials]
     batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
-    residuals_fn, jacobians_fn = F.make_batch_functions(sim, layout, default_sim_config(), cfg.jacobian)
+    residuals_fn, jacobians_fn = F.make_batch_functions(sim, layout, sim_cfg, cfg.jacobian)
 
     # Start values: the base (or prior) parameters, each participant's measured set-up, and the
     # importer's delay estimates for the offsets.
@@ -295,23 +322,62 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     cost = 0.5 * float(r @ r)
     if not history:
         history = [cost]
+    # Column norms of the first Jacobian: the scale against which an exploding one is recognised.
+    ref_norms = np.maximum(np.linalg.norm(J, axis=0), 1e-300)
+    n_fd = 0
+
+    def fd_jacobian(u):
+        """Central differences at a macroscopic step: the slope of a cost that is rough at small scales."""
+        h = cfg.fd_step
+        cols_ = []
+        for j in range(u.size):
+            e = np.zeros_like(u)
+            e[j] = h
+            cols_.append((evaluate(u + e, False)[0] - evaluate(u - e, False)[0]) / (2 * h))
+        return np.stack(cols_, axis=1)
+
+    def sane(J):
+        norms = np.linalg.norm(J, axis=0)
+        return bool(np.all(np.isfinite(J)) and np.all(norms < cfg.jacobian_blowup * ref_norms))
+
     bar = _progress(cfg.max_iterations, progress)
     converged = False
     it = it0
+    use_fd = False
     for it in range(it0, cfg.max_iterations):
+        if cfg.fd_step > 0 and (use_fd or not sane(J)):
+            # Forward-mode tangents grow without bound where the stick-slip of a slider turns chaotic
+            # (fit/README.md, "Uncertainty"): the exact derivative of that point is useless for a step,
+            # and so is a linear model that predicted the last step badly.
+            log.info("iteration %d: %s; using central differences (step %.3g)", it + 1,
+                     "the linear model predicted the last step badly" if use_fd and sane(J)
+                     else "the exact Jacobian explodes (stick-slip)", cfg.fd_step)
+            J = fd_jacobian(u)
+            n_fd += 1
         accepted = False
-        for _ in range(10):                       # inner loop: raise lambda until the step helps
-            du = F.lm_step(J, r, lam)
-            r_new, _, _ = evaluate(u + du, False)
-            cost_new = 0.5 * float(r_new @ r_new) if np.all(np.isfinite(r_new)) else math.inf
-            if cost_new < cost:
-                accepted = True
+        for attempt in range(2):
+            for _ in range(10):                       # inner loop: raise lambda until the step helps
+                du = F.lm_step(J, r, lam)
+                if cfg.max_step > 0 and np.max(np.abs(du)) > cfg.max_step:
+                    du = du * (cfg.max_step / np.max(np.abs(du)))     # trust region in unconstrained units
+                r_new, _, _ = evaluate(u + du, False)
+                cost_new = 0.5 * float(r_new @ r_new) if np.all(np.isfinite(r_new)) else math.inf
+                if cost_new < cost:
+                    accepted = True
+                    break
+                lam *= 4.0
+            if accepted or cfg.fd_step <= 0 or attempt == 1:
                 break
-            lam *= 4.0
+            log.info("iteration %d: no step of the exact Jacobian helps; retrying with central differences", it + 1)
+            J = fd_jacobian(u)
+            n_fd += 1
+            lam = cfg.lambda0
         if not accepted:
             log.info("no step lowers the cost any more (lambda %.3g): converged", lam)
             converged = True
             break
+        predicted = cost - 0.5 * float(np.sum((r + J @ du) ** 2))
+        use_fd = (cost - cost_new) < 0.25 * predicted          # gain ratio below 1/4: a rough cost
         rel = (cost - cost_new) / max(cost, 1e-300)
         u = u + du
         cost = cost_new
@@ -328,8 +394,21 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     bar(None, cost, lam)
 
     x = np.asarray(F.to_physical(u, lo, hi))
-    cov, _ = F.covariance(J, r, layout.size)
+    if cfg.fd_step > 0 and (n_fd > 0 or not sane(J)):
+        # The cost was rough somewhere on the way: the intervals use the slope at the scale of the
+        # finite-difference step, not the exact derivative of one (possibly chaotic) trajectory.
+        J = fd_jacobian(u)
+        n_fd += 1
+    cov_gn, s2 = F.covariance(J, r, layout.size)
+    uncertainty = {"method": cfg.intervals, "residual_variance": s2, "fd_jacobians": n_fd}
+    if cfg.intervals == "hac":
+        cov, info = F.covariance_hac(J, r, len(trials), int(batch.t_meas.shape[1]))
+        uncertainty.update(hac_bandwidth_samples=info["bandwidth"],
+                           sd_inflation_vs_gauss_newton=[float(v) for v in info["sd_inflation"]])
+    else:
+        cov = cov_gn
     ci = F.confidence_intervals(u, cov, lo, hi)
+    uncertainty["ci95_relative_width"] = [float(v) for v in (ci[1] - ci[0]) / np.where(x == 0, 1.0, np.abs(x))]
     sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(sd, sd)
     dxdu = np.asarray(F.dphys_du(u, lo, hi))
@@ -344,7 +423,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
         by_part[pid] = P.from_flat(vals, fixed)
     rms = _residual_rms(r_t, batch, cfg)
     return FitResult(layout, u, x, ci, cov, corr, history, it + 1 - it0 if history else 0, converged, rms,
-                     weak, s, time.perf_counter() - t_start, by_part, r_t, trials)
+                     weak, s, time.perf_counter() - t_start, by_part, r_t, trials, uncertainty)
 
 
 def _specs(names):
@@ -437,6 +516,7 @@ def results_document(result: FitResult, cfg: FitConfig) -> dict:
             "iterations": result.iterations, "converged": result.converged,
             "cost_history": result.cost_history, "wall_time_s": result.wall_time_s,
             "residual_rms": result.residual_rms, "trials": [t.trial_id for t in result.trials],
+            "uncertainty": result.uncertainty,
             "identifiability": {"singular_values": [float(s) for s in result.singular_values],
                                 "weak_directions": result.identifiability},
             "config": dataclasses.asdict(cfg),
