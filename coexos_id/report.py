@@ -112,6 +112,11 @@ def write_report(result, cfg, out_dir: Path) -> Path:
         + ", ".join(f"{html.escape(n)} ({v:+.2f})" for n, v in w["combination"]) + "</li>"
         for w in result.identifiability) or "<li>none: every direction is informed by the data</li>"
     rms = ", ".join(f"{k} {v:.3g}" for k, v in result.residual_rms.items())
+    unc = getattr(result, "uncertainty", {}) or {}
+    method = {"hac": "a Newey-West (HAC) sandwich over time: residuals are autocorrelated",
+              "gauss-newton": "the Gauss-Newton covariance"}.get(unc.get("method"), "the Gauss-Newton covariance")
+    if unc.get("fd_jacobians"):
+        method += "; slopes by central differences (the cost was rough on the way)"
     trials_html = "".join(
         f"<h3>{html.escape(tr.trial_id)}</h3><img src='{n}'><img src='{lp}'>" for tr, n, lp in figs)
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>coexos-id fit report</title>
@@ -122,7 +127,7 @@ table{{border-collapse:collapse}}tr:nth-child(even){{background:#f3f3f3}}img{{ma
 {result.iterations} iteration(s), {'converged' if result.converged else 'NOT converged (iteration limit)'};
 wall time {result.wall_time_s:.1f} s.</p>
 <p>Residual RMS: {html.escape(rms)}</p>
-<h2>Parameters (95 % intervals from the Gauss-Newton covariance)</h2>
+<h2>Parameters (95 % intervals from {html.escape(method)})</h2>
 <table><tr><th>parameter</th><th>value</th><th>95 % interval</th><th>unit</th></tr>{''.join(rows)}</table>
 <h2>Identifiability</h2><p>Weak directions of the Fisher information (relative units):</p><ul>{weak}</ul>
 <img src="correlation.png"><img src="trace.png">
