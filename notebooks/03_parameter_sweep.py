@@ -59,41 +59,9 @@ print(f"size {SIZE}; outputs in {OUT}")
 # the experiment does not reach: an error naming the file and the key).
 
 # %%
-# The small sweep: a 0.34 s trial at substeps 10 (settle, ramp to 5 deg, hold, 5 -> 15 -> 5 deg at
-# 90 deg/s). Keep this text identical to tests/test_sweep.py's CONFIG: one compiled program for both.
-TRIAL = """speed_deg_s = 90.0
-settle_s = 0.01
-hold_s = 0.02
-phi_start_deg = 5.0
-phi_peak_deg = 15.0"""
-SMALL = f"""
-[sweep]
-name = "tiny"
-design = "lhs"
-n_samples = 6
-seed = 3
-substeps = 10
-
-[parameters]
-"arm.upper_arm_mass_kg" = {{ range = [1.0, 4.0], unit = "kg" }}
-"sliders.P3.stiffness_n_per_m" = {{ range = [50.0, 500.0], unit = "N/m" }}
-
-[[experiments]]
-name = "I"
-{TRIAL}
-
-[[experiments]]
-name = "III"
-seconds = 0.25
-{TRIAL}
-
-[output]
-trajectories = true
-
-[run]
-x64 = true
-chunk_size = 2
-"""
+# The small sweep: fit/sweeps/tiny.toml (two 0.34 s trials: settle, ramp to 5 deg, hold,
+# 5 -> 15 -> 5 deg at 90 deg/s), the file tests/test_sweep.py runs too: one compiled program for both.
+SMALL = (ROOT / "fit" / "sweeps" / "tiny.toml").read_text()
 if SIZE == "small":
     path = OUT / "tiny.toml"
     path.write_text(SMALL)

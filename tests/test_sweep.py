@@ -30,41 +30,8 @@ from coexos_id.sweep_metrics import metric_names
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = os.environ.get("COEXOS_JAX_CACHE", str(ROOT / ".jax_cache"))
 
-# A 0.34 s trial at substeps 10: settle, ramp to 5 deg, hold, 5 -> 15 -> 5 deg at 90 deg/s.
-TRIAL = """speed_deg_s = 90.0
-settle_s = 0.01
-hold_s = 0.02
-phi_start_deg = 5.0
-phi_peak_deg = 15.0"""
-
-CONFIG = f"""
-[sweep]
-name = "tiny"
-design = "lhs"
-n_samples = 6
-seed = 3
-substeps = 10
-
-[parameters]
-"arm.upper_arm_mass_kg" = {{ range = [1.0, 4.0], unit = "kg" }}
-"sliders.P3.stiffness_n_per_m" = {{ range = [50.0, 500.0], unit = "N/m" }}
-
-[[experiments]]
-name = "I"
-{TRIAL}
-
-[[experiments]]
-name = "III"
-seconds = 0.25
-{TRIAL}
-
-[output]
-trajectories = true
-
-[run]
-x64 = true
-chunk_size = 2
-"""
+# The smallest sweep (two 0.34 s trials, 6 samples), shared with notebooks/03 so both compile one program.
+CONFIG = (ROOT / "fit" / "sweeps" / "tiny.toml").read_text()
 
 # The killed run: the process dies by SIGKILL right after chunk 0's files are in place, while
 # chunk 1 is already running on the device.
