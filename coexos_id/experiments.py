@@ -75,22 +75,27 @@ class Summary:
                 f"peak |T2|: {self.t2_peak_nm:.2f} N*m"]
 
 
+def p3_still_and_hysteresis_mm(phi_deg: np.ndarray, d3_mm: np.ndarray, phase: np.ndarray) -> tuple[float, float]:
+    """Experiment I's P3 figures: travel on the ascent at 45-80 deg, and the largest lag of the
+    descent over the ascent at equal elevation (50-115 deg) [mm]; NaN where a phase is missing."""
+    up, down = phase == 3, phase == 5
+    band = up & (phi_deg >= 45) & (phi_deg <= 80)
+    still = float(np.ptp(d3_mm[band])) if band.any() else float("nan")
+    hyst = float("nan")
+    if up.sum() > 2 and down.sum() > 2:
+        grid = np.linspace(50, 115, 27)
+        ascent = np.interp(grid, phi_deg[up], d3_mm[up])
+        order = np.argsort(phi_deg[down])
+        hyst = float(np.max(np.interp(grid, phi_deg[down][order], d3_mm[down][order]) - ascent))
+    return still, hyst
+
+
 def summarize(sim: Simulator, traj: Trajectory, phase: np.ndarray) -> Summary:
     """Figures the paper reports, from one simulated trial (phases of ``protocol.elevation_profile``)."""
     phi = np.degrees(traj.qpos[:, sim.idx.active_qpos[1]])
     d = traj.qpos[:, list(sim.idx.slider_qpos)] * 1e3
     cycle = phase >= 3
-    up, down = phase == 3, phase == 5
-    d3 = d[:, 2]
-    band = up & (phi >= 45) & (phi <= 80)
-    still = float(np.ptp(d3[band])) if band.any() else float("nan")
-    grid = np.linspace(50, 115, 27)
-    hyst = float("nan")
-    if up.sum() > 2 and down.sum() > 2:
-        ascent = np.interp(grid, phi[up], d3[up])
-        order = np.argsort(phi[down])
-        descent = np.interp(grid, phi[down][order], d3[down][order])
-        hyst = float(np.max(descent - ascent))
+    still, hyst = p3_still_and_hysteresis_mm(phi, d[:, 2], phase)
     return Summary(tuple(float(x) for x in d[cycle, :3].max(axis=0)), still, hyst,
                    float(np.abs(traj.torque_sensor_nm[cycle, 1]).max()))
 

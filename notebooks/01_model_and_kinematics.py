@@ -46,7 +46,7 @@ import numpy as np
 from coexos_id import jaxsetup
 
 jaxsetup.configure(x64=True)
-from coexos_id import datasets, kinematics, protocol  # noqa: E402
+from coexos_id import datasets, experiments, kinematics, protocol  # noqa: E402
 
 ROOT = Path(os.environ.get("COEXOS_ROOT", Path.cwd()))
 while not (ROOT / "datasets" / "bundled").is_dir() and ROOT != ROOT.parent:   # run from notebooks/ or the root
@@ -148,14 +148,9 @@ for tr in ds.trials():
     ph = ph[:n]
     elev = np.degrees(tr.angles_rad[:n, 1])
     d3 = tr.d_m[:n, 2] * 1e3
-    up, down = ph == 3, ph == 5
-    band = up & (elev >= 45) & (elev <= 80)
-    grid = np.linspace(55, 115, 25)
-    asc = np.interp(grid, elev[up], d3[up])
-    o = np.argsort(elev[down])
-    desc = np.interp(grid, elev[down][o], d3[down][o])
     pid = tr.info.participant
-    d3max[pid], still[pid], hyst[pid] = float(d3[ph >= 3].max()), float(np.ptp(d3[band])), float(np.max(desc - asc))
+    d3max[pid] = float(d3[ph >= 3].max())
+    still[pid], hyst[pid] = experiments.p3_still_and_hysteresis_mm(elev, d3, ph)
     ax.plot(elev[ph >= 3], d3[ph >= 3], lw=1.2, label=f"{pid} (bundled, Exp. I)")
 ax.axhline(95.0, color="0.5", lw=0.8, ls=":")
 ax.text(2, 97, "paper: measured max 95 mm", fontsize=8, color="0.3")
