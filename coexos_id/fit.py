@@ -216,22 +216,30 @@ def make_trial_residual(sim: Simulator, layout: FitLayout, cfg: SimConfig):
     return residual
 
 
-def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode: str = "auto"):
+JACOBIAN_MODES = ("auto", "vmap", "loop", "fd")
+
+
+def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode: str = "auto",
+                         fd_step: float = 1e-2):
     """Jitted ``residuals(U, trials) -> (n_trials, R)`` and ``jacobians(U, trials) -> (n_trials, R, k)``.
 
     ``U`` is (n_trials, k): each trial's slice of ``u`` (see ``FitLayout.trial_columns``).
     ``mode``: ``"vmap"`` batches the k JVPs (``jax.jacfwd``; best on a GPU), ``"loop"``
     calls one compiled JVP k times (on a CPU XLA compiles the vmapped JVP of a long
     rollout very slowly, while a single JVP compiles in about a minute); ``"auto"``
-    picks ``vmap`` on accelerators and ``loop`` on the CPU.  Both are exact.
+    picks ``vmap`` on accelerators and ``loop`` on the CPU.  Both are exact.  ``"fd"``:
+    central differences of step ``fd_step`` (unconstrained units) per trial and column,
+    with the compiled residual alone -- 2k rollouts per trial, no JVP to compile; on a CPU
+    a rollout costs about a quarter of a JVP, so this is the cheaper mode there, at a
+    truncation error of order ``fd_step**2`` (smooth costs only: fit/README.md, "Time step").
     """
     res = make_trial_residual(sim, layout, cfg)
     if mode == "auto":
         mode = "loop" if jax.default_backend() == "cpu" else "vmap"
     if mode == "vmap":
         return jax.jit(jax.vmap(res)), jax.jit(jax.vmap(jax.jacfwd(res)))
-    if mode != "loop":
-        raise ValueError(f"jacobian mode must be 'auto', 'vmap' or 'loop', got {mode!r}")
+    if mode not in ("loop", "fd"):
+        raise ValueError(f"jacobian mode must be one of {JACOBIAN_MODES}, got {mode!r}")
     # On a CPU, vmapping a long rollout is slower than a loop and compiles for minutes:
     # one compiled residual and one compiled JVP, called per trial (and per column).
     one = jax.jit(res)
@@ -246,7 +254,13 @@ def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode
         for i in range(U.shape[0]):
             tr = pick(trials, i)
             eye = np.eye(U.shape[1])
-            out.append(np.stack([np.asarray(column(U[i], eye[j], tr)) for j in range(U.shape[1])], axis=-1))
+            if mode == "fd":
+                h = fd_step * eye
+                cols = [(np.asarray(one(U[i] + h[j], tr)) - np.asarray(one(U[i] - h[j], tr))) / (2 * fd_step)
+                        for j in range(U.shape[1])]
+            else:
+                cols = [np.asarray(column(U[i], eye[j], tr)) for j in range(U.shape[1])]
+            out.append(np.stack(cols, axis=-1))
         return np.stack(out)
 
     return residuals, jacobians

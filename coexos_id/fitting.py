@@ -11,6 +11,7 @@ import fnmatch
 import json
 import logging
 import math
+import re
 import sys
 import time
 import tomllib
@@ -31,6 +32,12 @@ DEVICE_PREFIXES = ("sliders.", "drives.")
 PARTICIPANT_PREFIXES = ("tissue.", "shoulder.")
 
 
+# Largest simulation step at which the default friction laws are resolved: at 1 ms (and 0.5 ms) the
+# forward-mode tangent of d3 matches central differences to 1e-9, at 2 ms it is 1e5 times too large
+# and d3 is 1.4 mm off in Experiment I (fit/README.md, "Time step").
+COARSEST_RESOLVED_STEP_S = 1e-3
+
+
 class FitError(ValueError):
     """A fit that cannot be set up or run; the message says what to change."""
 
@@ -38,21 +45,24 @@ class FitError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class FitConfig:
     """A fit recipe (``fit/*.toml``)."""
-    device: tuple[str, ...] = ("sliders.*", "drives.*.coulomb_nm", "drives.*.viscous_nm_s_per_rad",
-                               "drives.R2.balance_r2_nm")
+    # Not the drives' friction, viscosity or armature: they act between motor and torque sensor, so
+    # with the drives following the measured angles they change no simulated channel (fit/README.md).
+    device: tuple[str, ...] = ("sliders.*", "drives.R2.balance_r2_nm")
     participant: tuple[str, ...] = ("tissue.*", "shoulder.l0_m", "shoulder.girdle_stiffness_n_per_m")
     fit_offsets: bool = True
     max_iterations: int = 15
     tolerance: float = 1e-6              # stop when the relative cost decrease is below this
     lambda0: float = 1e-2
-    timestep_s: float = 0.002            # simulation step of the fit (data may be logged at any rate)
-    substeps: int = 5                    # steps per simulated sample (0.002 s x 5 = 100 Hz)
+    timestep_s: float = 0.001            # simulation step of the fit (data may be logged at any rate);
+                                         # > 1 ms under-resolves the sliders' stick-slip (fit/README.md)
+    substeps: int = 10                   # steps per simulated sample (0.001 s x 10 = 100 Hz)
     x64: bool = True
     seed: int = 0
     displacement_noise_m: float = 5e-4   # sigma of d1-d3 (draw-wire noise and resolution)
     torque_noise_nm: float = 0.3         # sigma of T1-T5
     prior_relative_std: float = 0.0      # > 0: weak prior around the start values (MAP), relative width
-    jacobian: str = "auto"               # "vmap" (GPU), "loop" (CPU: one compiled JVP per column), "auto"
+    jacobian: str = "auto"               # "vmap" (GPU), "loop" (CPU: one compiled JVP per column), "auto",
+                                         # "fd" (central differences of step fd_step, per trial: no JVP)
     max_trial_s: float = 60.0
     drive_feedforward: bool = True       # drives follow the measured angles (tracking-error feed-forward)
     max_step: float = 0.5                # largest LM step per unknown, unconstrained units (0: none)
@@ -87,8 +97,8 @@ class FitConfig:
                 raise FitError(f"{path}: [fit] {k} must be a number, got {v!r}")
             elif k == "intervals" and v not in ("hac", "gauss-newton"):
                 raise FitError(f"{path}: [fit] intervals must be 'hac' or 'gauss-newton', got {v!r}")
-            elif k == "jacobian" and v not in ("auto", "vmap", "loop"):
-                raise FitError(f"{path}: [fit] jacobian must be 'auto', 'vmap' or 'loop', got {v!r}")
+            elif k == "jacobian" and v not in F.JACOBIAN_MODES:
+                raise FitError(f"{path}: [fit] jacobian must be one of {list(F.JACOBIAN_MODES)}, got {v!r}")
             elif "bool" in str(want) and not isinstance(v, bool):
                 raise FitError(f"{path}: [fit] {k} must be true or false, got {v!r}")
             kw[k] = v
@@ -253,10 +263,21 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     layout = F.FitLayout(device_names, part_names, participants, trial_names, tuple(ids),
                          tuple(t.participant for t in trials))
     sim = sim or Simulator("right", "male", cfg.substeps, timestep=cfg.timestep_s)
+    if sim.dt > COARSEST_RESOLVED_STEP_S * (1 + 1e-9):
+        log.warning("fit time step %.2g ms: above %.0f ms the sliders' stick-slip is not resolved (exact "
+                    "Jacobians explode, the cost is rough, d3 is off by ~1 mm; fit/README.md 'Time step')",
+                    sim.dt * 1e3, COARSEST_RESOLVED_STEP_S * 1e3)
+    hidden = [n for n in device_names if re.match(r"drives\.\w+\.(coulomb_nm|stribeck_nm|viscous_nm_s_per_rad|armature_kg_m2)$", n)]
+    if hidden and cfg.drive_feedforward:
+        log.warning("%s act between motor and output torque sensor: with drive_feedforward the simulated "
+                    "channels do not depend on them (not identifiable; their intervals will say so). "
+                    "Identifying drive friction needs motor currents.", ", ".join(hidden))
     sim_cfg = default_sim_config()
     prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.drive_feedforward else None) for t in trials]
     batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
-    residuals_fn, jacobians_fn = F.make_batch_functions(sim, layout, sim_cfg, cfg.jacobian)
+    if cfg.jacobian == "fd" and cfg.fd_step <= 0:
+        raise FitError("jacobian = 'fd' needs fd_step > 0 (the central-difference step, unconstrained units)")
+    residuals_fn, jacobians_fn = F.make_batch_functions(sim, layout, sim_cfg, cfg.jacobian, cfg.fd_step)
 
     # Start values: the base (or prior) parameters, each participant's measured set-up, and the
     # importer's delay estimates for the offsets.

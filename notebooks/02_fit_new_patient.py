@@ -99,8 +99,8 @@ if SIZE == "small":
     from coexos_id.sim import Simulator
 
     FITTED = ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m")
-    cfg = fitting.FitConfig(participant=FITTED, fit_offsets=False, max_iterations=4, timestep_s=0.002,
-                            substeps=5, displacement_noise_m=2e-4, torque_noise_nm=0.05)
+    cfg = fitting.FitConfig(participant=FITTED, fit_offsets=False, max_iterations=4, timestep_s=0.001,
+                            substeps=10, displacement_noise_m=2e-4, torque_noise_nm=0.05)
     device_truth = {n: e["value"] for n, e in truth_doc["device"]["parameters"].items()}
     truth = P.from_flat({**device_truth, **{n: p01_truth[n] for n in FITTED}}, prior)
     sim = Simulator("right", "male", cfg.substeps, timestep=cfg.timestep_s)

@@ -17,14 +17,18 @@ from coexos_id import params as P
 from coexos_id.physics import default_sim_config
 from coexos_id.sim import Simulator
 
-FITTED_DEVICE = ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n", "drives.R2.coulomb_nm")
+# Not drives.R2.coulomb_nm: the torque sensors sit on the output side of the gears, and the fit's
+# drives follow the measured angles, so a drive's friction changes neither the simulated motion nor
+# the simulated sensor torque -- it is identifiable only from motor currents (measured: -92 % with a
+# 95 % interval of [-100 %, +2,430 %] when it was fitted here at 1 ms).
+FITTED_DEVICE = ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n")
 FITTED_PARTICIPANT = ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m")
 NOISE_D, NOISE_T = 2e-4, 0.05
 
 
 @pytest.fixture(scope="module")
 def fit_sim():
-    return Simulator(substeps=5, timestep=0.002)
+    return Simulator(substeps=10, timestep=0.001)         # the fit's default step (FitConfig)
 
 
 def _truth(seed=20261213):
@@ -59,7 +63,7 @@ def recovery(fit_sim):
     trials = _trials(fit_sim, truth, ("I", "III"), seed=7)
     cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=8, tolerance=1e-3, displacement_noise_m=NOISE_D,
-                            torque_noise_nm=NOISE_T, timestep_s=0.002, substeps=5)
+                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10)
     result = fitting.run_fit(trials, cfg, progress=False, sim=fit_sim)
     return truth, result, cfg
 
@@ -77,28 +81,49 @@ def _relative_errors(recovery):
 def test_recovers_friction_and_shoulder(recovery):
     rel = _relative_errors(recovery)
     assert rel["sliders.P3.coulomb_n"] < 0.10                  # friction within 10 %
-    assert rel["drives.R2.coulomb_nm"] < 0.10
     assert rel["shoulder.l0_m"] < 0.02
     assert recovery[1].converged
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "known shortfall (issue 4), measured 2026-12-14: P3 stiffness +4.2 % (goal 2 %), upper-arm tissue "
-    "elastic -10.7 % (goal 10 %). P3's spring and the tissue act in series along the arm, and the fit "
-    "stops in their valley at a cost of 6,396 against 4,381 at the truth: the stick-slip of P3 "
-    "makes the cost rough (exact tangents explode, fit/README.md 'Uncertainty'), and neither central "
-    "differences nor Levenberg-Marquardt get out of it."))
+    "known shortfall (issue 4), measured 2026-12-14 at 1 ms: the fit stops at 4,724 (rel. decrease "
+    "< tolerance 1e-3 after 8 iterations: 7,807 -> 4,818 -> 4,740 -> 4,728 -> 4,724) against 4,359 at "
+    "the truth; singular values 100 / 25 / 4.5 / 0.026 (relative units): Levenberg-Marquardt crawls "
+    "along the P3-spring/tissue valley.  At 2 ms it stopped at 6,396 against 4,381."))
+def test_fit_reaches_the_optimum(recovery, fit_sim):
+    """The fit ends at or below the cost of the truth, and near the noise floor.
+
+    At a 2 ms step it stopped at 6,396 against 4,381 at the truth (fit/README.md "Time step"): P3's
+    stick-slip was under-resolved and the cost rough.  The truth's own cost is above the noise floor
+    (0.5 chi^2 of n residuals: n/2 +- sqrt(n/2)) by what the drive feed-forward cannot reproduce
+    (fit/README.md); the end cost may be below the truth's by that much, no more.
+    """
+    truth, res, cfg = recovery
+    at_truth = fitting.run_fit(res.trials, dataclasses.replace(cfg, max_iterations=0, jacobian="fd"),
+                               base=truth, progress=False, sim=fit_sim).cost_history[0]
+    n = np.count_nonzero(res.residuals_by_trial)           # padding carries zero weight
+    end = res.cost_history[-1]
+    print(f"end cost {end:.1f}, at the truth {at_truth:.1f}, noise floor {n / 2:.0f}; history",
+          np.round(res.cost_history))
+    assert end <= at_truth + 2 * np.sqrt(n / 2)            # not stuck above the truth
+    assert end > n / 2 - 4 * np.sqrt(n / 2)                # and not fitting the noise
+    assert at_truth < 1.5 * n / 2                          # the model error is a fraction of the noise
+
+
 def test_recovers_spring_and_tissue(recovery):
+    """Issue 4: spring stiffness within 2 %; the tissue in series with it within 10 % (at 2 ms: 4.2 % / 10.7 %)."""
     rel = _relative_errors(recovery)
     assert rel["sliders.P3.stiffness_n_per_m"] < 0.02          # stiffness within 2 %
     assert rel["tissue.upper_arm.elastic_n_per_m"] < 0.10
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "known shortfall (issue 4), measured 2026-12-14: the Newey-West intervals (5.7-7.9x the Gauss-Newton "
-    "ones, 0.7-4.3 % wide) cover the truth for 1 of 5 parameters (Gauss-Newton: 0 of 5). The estimate is "
-    "not at the optimum (cost 6,396 against 4,381 at the truth), and no interval built on the "
-    "local curvature of a point that is not the optimum can cover; see fit/README.md 'Uncertainty'."))
+    "known shortfall (issue 4), measured 2026-12-14 at 1 ms: the Newey-West intervals (2.5-3.2x the "
+    "Gauss-Newton ones, 0.07-2.5 % wide) cover the truth for 1 of 4 parameters (P3 Coulomb); errors "
+    "1.35 / 0.15 / 2.5 / 1.19 % (P3 stiffness, P3 Coulomb, tissue, l0).  The estimate is not at the "
+    "optimum (test_fit_reaches_the_optimum), and the truth's own cost is 1.3x the noise floor (4,359 "
+    "vs 3,360: what the drive feed-forward does not reproduce, mostly in T2), a model error that the "
+    "intervals do not include; see fit/README.md 'Time step'."))
 def test_confidence_intervals_cover_the_truth(recovery):
     """95 % intervals contain the truth for >= 80 % of the parameters, and are not uselessly wide."""
     truth, res, _ = recovery
@@ -136,6 +161,28 @@ def test_outputs_are_complete_and_loadable(recovery, tmp_path):
     assert (tmp_path / "fit" / "report" / "report.html").read_text().count("<img") >= 4
     with pytest.raises(FileExistsError):
         fitting.write_results(res, cfg, tmp_path / "fit")
+
+
+def test_central_difference_jacobians_match_the_exact_ones(fit_sim):
+    """``jacobian = "fd"`` (central differences per trial, no JVP) gives the exact mode's curvature.
+
+    Compared through what the fit makes of the Jacobian: the singular values of the identifiability
+    analysis and the parameter covariance, on a 1 s slice of Experiment III at the fit's 1 ms step.
+    """
+    raw = _trials(fit_sim, _truth(), ("III",), seed=3)[0]
+    raw = dataclasses.replace(raw, columns={k: v[:100] for k, v in raw.columns.items()})
+    out = {}
+    for mode in ("loop", "fd"):
+        cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
+                                max_iterations=0, jacobian=mode, intervals="gauss-newton",
+                                displacement_noise_m=NOISE_D, torque_noise_nm=NOISE_T,
+                                timestep_s=0.001, substeps=10)
+        out[mode] = fitting.run_fit([raw], cfg, progress=False, sim=fit_sim)
+    a, b = out["loop"], out["fd"]
+    print("singular values exact", a.singular_values, "fd", b.singular_values)
+    np.testing.assert_allclose(b.singular_values, a.singular_values, rtol=1e-3)
+    np.testing.assert_allclose(np.sqrt(np.diag(b.cov_u)), np.sqrt(np.diag(a.cov_u)), rtol=1e-3)
+    assert a.singular_values.min() > 0
 
 
 def test_bad_recipes_are_refused(tmp_path):
@@ -210,7 +257,7 @@ def test_recovery_and_coverage_over_repeated_seeds(fit_sim):
     """Issue 4's criteria over fresh truths and noise: springs 2 %, friction 10 %, CIs cover >= 90 %."""
     cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=8, tolerance=1e-3, displacement_noise_m=NOISE_D,
-                            torque_noise_nm=NOISE_T, timestep_s=0.002, substeps=5)
+                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10)
     covered, rel = [], []
     for truth_seed, noise_seed in ((101, 11), (202, 22), (303, 33)):
         truth = _truth(truth_seed)
@@ -226,5 +273,4 @@ def test_recovery_and_coverage_over_repeated_seeds(fit_sim):
     names = list(FITTED_DEVICE + FITTED_PARTICIPANT)
     assert np.all(rel[:, names.index("sliders.P3.stiffness_n_per_m")] < 0.02)
     assert np.all(rel[:, names.index("sliders.P3.coulomb_n")] < 0.10)
-    assert np.all(rel[:, names.index("drives.R2.coulomb_nm")] < 0.10)
     assert covered.mean() >= 0.9, covered
