@@ -222,6 +222,12 @@ def import_can_log(path: str | Path, profile: DeviceProfile, *, max_gap_samples:
     if not complete.any():
         raise CanLogError(f"{path}: no SYNC is followed by the TPDOs of all five drives (node ids "
                           f"{[x.node_id for x in j]}); is this a log of a session with this profile ({profile.path})?")
+    # the draw-wire node becomes OPERATIONAL on its own NMT command, and may start a few SYNCs after
+    # the drives: begin (and end) where it sends too, if it ever does
+    if profile.draw_wire is not None:
+        with_dw = complete & np.isfinite(dec["draw_wire"]).all(axis=1)
+        if with_dw.any():
+            complete = with_dw
     lo, hi = int(np.argmax(complete)), len(complete) - int(np.argmax(complete[::-1]))
     t_first = float(dec["t_sync"][lo])
     t = dec["t_sync"][lo:hi] - t_first         # relative first: epoch stamps carry only ~0.2 us
