@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 from pathlib import Path
@@ -32,7 +31,7 @@ def run_fit(args) -> int:
     if args.max_iterations is not None:
         cfg = dataclasses.replace(cfg, max_iterations=args.max_iterations)
     jaxsetup.configure(x64=cfg.x64)
-    from coexos_id import datasets, fitting, params
+    from coexos_id import datasets, fitting
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     if (args.out / "params.json").exists() and not (args.overwrite or args.resume):
         raise UserError(f"{args.out / 'params.json'} exists; pass --overwrite (or --resume) or choose another --out")
@@ -45,11 +44,9 @@ def run_fit(args) -> int:
             raise UserError(f"{args.dataset}: no trials for participant(s) {missing}; the dataset has {sorted(known)}")
         trials = [t for t in trials if t.participant in args.participant]
     prior, prior_std = None, None
-    if args.prior:
-        prior = params.load(args.prior)
-        doc = json.loads(Path(args.prior).read_text())
-        prior_std = {n: c.get("std") for n, c in doc.get("cohort", {}).items() if c.get("std")}
     try:
+        if args.prior:
+            prior, prior_std = fitting.load_prior(args.prior)
         result = fitting.run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=prior is not None,
                                  checkpoint=args.out / "checkpoint.json", resume=args.resume)
     except FitError as e:

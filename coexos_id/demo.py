@@ -30,15 +30,6 @@ RECIPE = ROOT / "fit" / "demo.toml"
 DEMO_TRIALS = ("I",)
 
 
-def load_prior(path: Path | str):
-    """A ``--prior`` file -> (Params, {flat name: std}), read as ``coexos-id fit --prior`` reads it."""
-    from coexos_id import params as P
-    p = P.load(path)
-    doc = json.loads(Path(path).read_text())
-    std = {n: c.get("std") for n, c in doc.get("cohort", {}).items() if isinstance(c, dict) and c.get("std")}
-    return p, std
-
-
 def truth_of(pid: str, path: Path = TRUTH) -> dict[str, float]:
     """The generator's true values (device + participant ``pid``) {flat name: value}."""
     doc = json.loads(Path(path).read_text())
@@ -110,7 +101,7 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     if not trials:
         raise SystemExit(f"demo: no Experiment {DEMO_TRIALS} trials for participant {pid} in {BUNDLED}")
     cfg = fitting.FitConfig.load(RECIPE)
-    prior, prior_std = load_prior(PRIOR)
+    prior, prior_std = fitting.load_prior(PRIOR)
     truth = truth_of(pid)
     print(f"[2/3] new-patient fit of participant {pid}: {len(trials)} trial(s) of {BUNDLED.relative_to(ROOT)}, "
           f"recipe {RECIPE.relative_to(ROOT)},\n      device held at its bench calibration "

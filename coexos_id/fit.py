@@ -219,6 +219,21 @@ def make_trial_residual(sim: Simulator, layout: FitLayout, cfg: SimConfig):
 JACOBIAN_MODES = ("auto", "vmap", "loop", "fd")
 
 
+def resolve_jacobian_mode(mode: str) -> str:
+    """``"auto"`` -> ``"fd"`` on a CPU, ``"vmap"`` on an accelerator; any other mode is checked and kept.
+
+    On a CPU central differences are both cheaper (a rollout costs about a quarter of a JVP, and
+    nothing but the residual compiles) and better for the step: on the recovery problem of
+    ``tests/test_fit.py`` they reached the truth's cost in 11 iterations, where exact JVPs stalled
+    above it after 14 (fit/README.md, "Jacobians").
+    """
+    if mode == "auto":
+        return "fd" if jax.default_backend() == "cpu" else "vmap"
+    if mode not in JACOBIAN_MODES:
+        raise ValueError(f"jacobian mode must be one of {JACOBIAN_MODES}, got {mode!r}")
+    return mode
+
+
 def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode: str = "auto",
                          fd_step: float = 1e-2):
     """Jitted ``residuals(U, trials) -> (n_trials, R)`` and ``jacobians(U, trials) -> (n_trials, R, k)``.
@@ -226,20 +241,20 @@ def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode
     ``U`` is (n_trials, k): each trial's slice of ``u`` (see ``FitLayout.trial_columns``).
     ``mode``: ``"vmap"`` batches the k JVPs (``jax.jacfwd``; best on a GPU), ``"loop"``
     calls one compiled JVP k times (on a CPU XLA compiles the vmapped JVP of a long
-    rollout very slowly, while a single JVP compiles in about a minute); ``"auto"``
-    picks ``vmap`` on accelerators and ``loop`` on the CPU.  Both are exact.  ``"fd"``:
+    rollout very slowly, while a single JVP compiles in about a minute).  Both are exact.
+    ``"auto"``: see :func:`resolve_jacobian_mode`.  ``"fd"``:
     central differences of step ``fd_step`` (unconstrained units) per trial and column,
     with the compiled residual alone -- 2k rollouts per trial, no JVP to compile; on a CPU
     a rollout costs about a quarter of a JVP, so this is the cheaper mode there, at a
     truncation error of order ``fd_step**2`` (smooth costs only: fit/README.md, "Time step").
     """
     res = make_trial_residual(sim, layout, cfg)
-    if mode == "auto":
-        mode = "loop" if jax.default_backend() == "cpu" else "vmap"
-    if mode == "vmap":
-        return jax.jit(jax.vmap(res)), jax.jit(jax.vmap(jax.jacfwd(res)))
-    if mode not in ("loop", "fd"):
-        raise ValueError(f"jacobian mode must be one of {JACOBIAN_MODES}, got {mode!r}")
+    mode = resolve_jacobian_mode(mode)
+    if mode == "vmap" or (mode == "fd" and jax.default_backend() != "cpu"):
+        batched = jax.jit(jax.vmap(res))
+        if mode == "fd":
+            return batched, lambda U, trials: central_differences(batched, U, trials, fd_step)
+        return batched, jax.jit(jax.vmap(jax.jacfwd(res)))
     # On a CPU, vmapping a long rollout is slower than a loop and compiles for minutes:
     # one compiled residual and one compiled JVP, called per trial (and per column).
     one = jax.jit(res)
@@ -250,20 +265,28 @@ def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode
         return np.stack([np.asarray(one(U[i], pick(trials, i))) for i in range(U.shape[0])])
 
     def jacobians(U, trials):
-        out = []
-        for i in range(U.shape[0]):
-            tr = pick(trials, i)
-            eye = np.eye(U.shape[1])
-            if mode == "fd":
-                h = fd_step * eye
-                cols = [(np.asarray(one(U[i] + h[j], tr)) - np.asarray(one(U[i] - h[j], tr))) / (2 * fd_step)
-                        for j in range(U.shape[1])]
-            else:
-                cols = [np.asarray(column(U[i], eye[j], tr)) for j in range(U.shape[1])]
-            out.append(np.stack(cols, axis=-1))
-        return np.stack(out)
+        if mode == "fd":
+            return central_differences(residuals, U, trials, fd_step)
+        eye = np.eye(U.shape[1])
+        return np.stack([np.stack([np.asarray(column(U[i], eye[j], pick(trials, i))) for j in range(U.shape[1])],
+                                  axis=-1) for i in range(U.shape[0])])
 
     return residuals, jacobians
+
+
+def central_differences(residuals, U, trials, step: float) -> np.ndarray:
+    """``(n_trials, R, k)`` central differences of ``residuals(U, trials)`` at ``step`` (unconstrained units).
+
+    Each trial depends only on its own row of ``U``, so moving column ``j`` of every row at once
+    gives every trial's column ``j``: 2k batch evaluations, whatever the number of trials.
+    """
+    U = np.asarray(U, float)
+    cols = []
+    for j in range(U.shape[1]):
+        E = np.zeros_like(U)
+        E[:, j] = step
+        cols.append((np.asarray(residuals(U + E, trials)) - np.asarray(residuals(U - E, trials))) / (2 * step))
+    return np.stack(cols, axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,7 +11,6 @@ import fnmatch
 import json
 import logging
 import math
-import re
 import sys
 import time
 import tomllib
@@ -29,6 +28,11 @@ from coexos_id.sim import Simulator
 log = logging.getLogger("coexos_id.fit")
 
 DEVICE_PREFIXES = ("sliders.", "drives.")
+# The drives' parameters that act between motor and output torque sensor: with the fit's drives
+# following the measured angles (``drive_feedforward``) they change no simulated channel, so they
+# are not in the default recipe and fitting them draws a warning; identifying them needs motor
+# currents (fit/README.md, "Time step").
+DRIVE_PARAMETERS_BEHIND_SENSOR = ("coulomb_nm", "stribeck_nm", "viscous_nm_s_per_rad", "armature_kg_m2")
 PARTICIPANT_PREFIXES = ("tissue.", "shoulder.")
 
 
@@ -45,8 +49,7 @@ class FitError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class FitConfig:
     """A fit recipe (``fit/*.toml``)."""
-    # Not the drives' friction, viscosity or armature: they act between motor and torque sensor, so
-    # with the drives following the measured angles they change no simulated channel (fit/README.md).
+    # Not the drives' friction, viscosity or armature: DRIVE_PARAMETERS_BEHIND_SENSOR.
     device: tuple[str, ...] = ("sliders.*", "drives.R2.balance_r2_nm")
     participant: tuple[str, ...] = ("tissue.*", "shoulder.l0_m", "shoulder.girdle_stiffness_n_per_m")
     fit_offsets: bool = True
@@ -61,8 +64,9 @@ class FitConfig:
     displacement_noise_m: float = 5e-4   # sigma of d1-d3 (draw-wire noise and resolution)
     torque_noise_nm: float = 0.3         # sigma of T1-T5
     prior_relative_std: float = 0.0      # > 0: weak prior around the start values (MAP), relative width
-    jacobian: str = "auto"               # "vmap" (GPU), "loop" (CPU: one compiled JVP per column), "auto",
-                                         # "fd" (central differences of step fd_step, per trial: no JVP)
+    jacobian: str = "auto"               # "vmap" (exact, all JVP columns at once), "loop" (exact, one compiled
+                                         # JVP per column), "fd" (central differences of step fd_step, per
+                                         # trial: no JVP), "auto" (fd on a CPU, vmap on a GPU)
     max_trial_s: float = 60.0
     drive_feedforward: bool = True       # drives follow the measured angles (tracking-error feed-forward)
     max_step: float = 0.5                # largest LM step per unknown, unconstrained units (0: none)
@@ -116,6 +120,31 @@ def select_names(patterns: tuple[str, ...], allowed_prefixes: tuple[str, ...], w
                            f"{allowed_prefixes} (see `coexos-id params --list`)")
         out += [h for h in hits if h not in out]
     return tuple(out)
+
+
+def load_prior(path: Path | str) -> tuple[P.Params, dict[str, float]]:
+    """A ``--prior`` file (a cohort fit's params.json) -> (its parameters, {flat name: cohort std}).
+
+    The parameters are the start and the fixed device values of a new-patient fit; the cohort's
+    spread of each participant parameter (``cohort.NAME.std``), where there is one, is the width
+    of its Gaussian prior.
+    """
+    path = Path(path)
+    p = P.load(path)
+    cohort = json.loads(path.read_text()).get("cohort", {})
+    if not isinstance(cohort, dict) or not all(isinstance(c, dict) for c in cohort.values()):
+        raise FitError(f"{path}: 'cohort' must map parameter names to {{'mean', 'std', 'unit'}} (as "
+                       "`coexos-id fit` writes it); remove it to use the parameters without a prior")
+    std = {}
+    for n, c in cohort.items():
+        v = c.get("std")
+        if v is None:
+            continue
+        if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise FitError(f"{path}: cohort.{n}.std must be a non-negative number, got {v!r}")
+        if v > 0:
+            std[n] = float(v)
+    return p, std
 
 
 # ---------------------------------------------------------------------------
@@ -237,19 +266,57 @@ class FitResult:
     uncertainty: dict = dataclasses.field(default_factory=dict)   # how the intervals were made (see fit/README.md)
 
 
-def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = None,
-            prior: P.Params | None = None, prior_std: dict[str, float] | None = None,
-            participant_only: bool = False,
-            checkpoint: Path | None = None, resume: bool = False, progress: bool | None = None,
-            sim: Simulator | None = None) -> FitResult:
-    """Fit the cohort's device parameters and every participant's parameters to the trials.
+@dataclasses.dataclass
+class Problem:
+    """A fit set up: the layout, the padded trials, the compiled functions, the start and the prior.
 
-    ``prior``: a previous (cohort) fit; with ``participant_only`` the device
-    parameters are fixed at its values and only the participant's are fitted
-    (the new-patient workflow).  ``prior_std``: the cohort's spread per flat
-    name; with it the fit is MAP with a Gaussian prior at the prior's values.
+    ``evaluate`` is the whole objective: the weighted residuals of every trial, the prior's rows,
+    and (on request) their Jacobian with respect to the unconstrained unknowns ``u``.
     """
-    t_start = time.perf_counter()
+    layout: F.FitLayout
+    trials: list[RawTrial]
+    batch: F.TrialData
+    device_names: tuple[str, ...]
+    part_names: tuple[str, ...]
+    participants: tuple[str, ...]
+    first: dict                   # participant id -> one of their trials (its measured set-up)
+    u0: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    prior: F.Prior | None
+    residuals_fn: object
+    jacobians_fn: object
+    jacobian_mode: str            # as resolved (fit.resolve_jacobian_mode)
+    fd_step: float
+
+    def evaluate(self, u, jacobian: str | None = None):
+        """``(r, J, r_by_trial)``; ``jacobian``: None, ``"exact"`` (the recipe's mode) or ``"fd"``."""
+        cols = [self.layout.trial_columns(i) for i in range(len(self.trials))]
+        U = np.stack([u[c] for c in cols])
+        r_t = np.asarray(self.residuals_fn(U, self.batch))
+        J_t = None
+        if jacobian == "exact":
+            J_t = np.asarray(self.jacobians_fn(U, self.batch))
+        elif jacobian == "fd":
+            J_t = F.central_differences(self.residuals_fn, U, self.batch, self.fd_step)
+        r, J = F.assemble(self.layout, r_t, J_t)
+        if self.prior is not None:
+            x = np.asarray(F.to_physical(u, self.lo, self.hi))
+            r = np.concatenate([r, self.prior.residual(x)])
+            if J is not None:
+                J = np.concatenate([J, self.prior.jacobian(np.asarray(F.dphys_du(u, self.lo, self.hi)))])
+        return r, J, r_t
+
+    def cost(self, u=None) -> float:
+        """Half the sum of squares of the objective (no Jacobian); at the start values by default."""
+        r = self.evaluate(self.u0 if u is None else u)[0]
+        return 0.5 * float(r @ r)
+
+
+def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = None,
+                  prior: P.Params | None = None, prior_std: dict[str, float] | None = None,
+                  participant_only: bool = False, sim: Simulator | None = None) -> Problem:
+    """Everything :func:`run_fit` iterates on (arguments as there), from the trials and the recipe."""
     if not trials:
         raise FitError("no trials to fit")
     base = prior if prior is not None else (base or P.default_params())
@@ -267,7 +334,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
         log.warning("fit time step %.2g ms: above %.0f ms the sliders' stick-slip is not resolved (exact "
                     "Jacobians explode, the cost is rough, d3 is off by ~1 mm; fit/README.md 'Time step')",
                     sim.dt * 1e3, COARSEST_RESOLVED_STEP_S * 1e3)
-    hidden = [n for n in device_names if re.match(r"drives\.\w+\.(coulomb_nm|stribeck_nm|viscous_nm_s_per_rad|armature_kg_m2)$", n)]
+    hidden = [n for n in device_names if n.startswith("drives.") and n.endswith(DRIVE_PARAMETERS_BEHIND_SENSOR)]
     if hidden and cfg.drive_feedforward:
         log.warning("%s act between motor and output torque sensor: with drive_feedforward the simulated "
                     "channels do not depend on them (not identifiable; their intervals will say so). "
@@ -277,7 +344,8 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
     if cfg.jacobian == "fd" and cfg.fd_step <= 0:
         raise FitError("jacobian = 'fd' needs fd_step > 0 (the central-difference step, unconstrained units)")
-    residuals_fn, jacobians_fn = F.make_batch_functions(sim, layout, sim_cfg, cfg.jacobian, cfg.fd_step)
+    mode = F.resolve_jacobian_mode(cfg.jacobian)
+    residuals_fn, jacobians_fn = F.make_batch_functions(sim, layout, sim_cfg, mode, cfg.fd_step)
 
     # Start values: the base (or prior) parameters, each participant's measured set-up, and the
     # importer's delay estimates for the offsets.
@@ -299,7 +367,6 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     names_global = ([*device_names] + [n for _ in participants for n in part_names]
                     + [n for _ in trials for n in trial_names])
     lo, hi = F.bounds(names_global)
-    u = F.to_unconstrained(x0, lo, hi)
     pri = None
     mean, std = np.full(x0.size, np.nan), np.full(x0.size, np.nan)
     if prior_std:
@@ -313,19 +380,32 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
                 std[j] = cfg.prior_relative_std * max(abs(x0[j]), spec.scale)
     if np.isfinite(mean).any():
         pri = F.Prior(mean, std)
-    cols = [layout.trial_columns(i) for i in range(len(trials))]
+    return Problem(layout, list(trials), batch, device_names, part_names, participants, first,
+                   F.to_unconstrained(x0, lo, hi), lo, hi, pri, residuals_fn, jacobians_fn, mode, cfg.fd_step)
+
+
+def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = None,
+            prior: P.Params | None = None, prior_std: dict[str, float] | None = None,
+            participant_only: bool = False,
+            checkpoint: Path | None = None, resume: bool = False, progress: bool | None = None,
+            sim: Simulator | None = None) -> FitResult:
+    """Fit the cohort's device parameters and every participant's parameters to the trials.
+
+    ``prior``: a previous (cohort) fit; with ``participant_only`` the device
+    parameters are fixed at its values and only the participant's are fitted
+    (the new-patient workflow).  ``prior_std``: the cohort's spread per flat
+    name; with it the fit is MAP with a Gaussian prior at the prior's values.
+    """
+    t_start = time.perf_counter()
+    base = prior if prior is not None else (base or P.default_params())
+    pb = build_problem(trials, cfg, base=base, prior=prior, prior_std=prior_std,
+                       participant_only=participant_only, sim=sim)
+    layout, batch, lo, hi = pb.layout, pb.batch, pb.lo, pb.hi
+    device_names, part_names, participants, first = pb.device_names, pb.part_names, pb.participants, pb.first
+    u = pb.u0
 
     def evaluate(u, with_jacobian):
-        U = np.stack([u[c] for c in cols])
-        r_t = np.asarray(residuals_fn(U, batch))
-        J_t = np.asarray(jacobians_fn(U, batch)) if with_jacobian else None
-        r, J = F.assemble(layout, r_t, J_t)
-        if pri is not None:
-            x = np.asarray(F.to_physical(u, lo, hi))
-            r = np.concatenate([r, pri.residual(x)])
-            if J is not None:
-                J = np.concatenate([J, pri.jacobian(np.asarray(F.dphys_du(u, lo, hi)))])
-        return r, J, r_t
+        return pb.evaluate(u, "exact" if with_jacobian else None)
 
     lam, history, it0 = cfg.lambda0, [], 0
     if resume and checkpoint is not None and checkpoint.exists():
@@ -346,16 +426,13 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     # Column norms of the first Jacobian: the scale against which an exploding one is recognised.
     ref_norms = np.maximum(np.linalg.norm(J, axis=0), 1e-300)
     n_fd = 0
+    # Guard the exact Jacobians with central differences where they explode or mislead (with
+    # jacobian = "fd" every Jacobian is one already).
+    guard = cfg.fd_step > 0 and pb.jacobian_mode != "fd"
 
     def fd_jacobian(u):
         """Central differences at a macroscopic step: the slope of a cost that is rough at small scales."""
-        h = cfg.fd_step
-        cols_ = []
-        for j in range(u.size):
-            e = np.zeros_like(u)
-            e[j] = h
-            cols_.append((evaluate(u + e, False)[0] - evaluate(u - e, False)[0]) / (2 * h))
-        return np.stack(cols_, axis=1)
+        return pb.evaluate(u, "fd")[1]
 
     def sane(J):
         norms = np.linalg.norm(J, axis=0)
@@ -366,7 +443,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     it = it0
     use_fd = False
     for it in range(it0, cfg.max_iterations):
-        if cfg.fd_step > 0 and (use_fd or not sane(J)):
+        if guard and (use_fd or not sane(J)):
             # Forward-mode tangents grow without bound where the stick-slip of a slider turns chaotic
             # (fit/README.md, "Uncertainty"): the exact derivative of that point is useless for a step,
             # and so is a linear model that predicted the last step badly.
@@ -387,7 +464,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
                     accepted = True
                     break
                 lam *= 4.0
-            if accepted or cfg.fd_step <= 0 or attempt == 1:
+            if accepted or not guard or attempt == 1:
                 break
             log.info("iteration %d: no step of the exact Jacobian helps; retrying with central differences", it + 1)
             J = fd_jacobian(u)
@@ -415,13 +492,14 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     bar(None, cost, lam)
 
     x = np.asarray(F.to_physical(u, lo, hi))
-    if cfg.fd_step > 0 and (n_fd > 0 or not sane(J)):
+    if guard and (n_fd > 0 or not sane(J)):
         # The cost was rough somewhere on the way: the intervals use the slope at the scale of the
         # finite-difference step, not the exact derivative of one (possibly chaotic) trajectory.
         J = fd_jacobian(u)
         n_fd += 1
     cov_gn, s2 = F.covariance(J, r, layout.size)
-    uncertainty = {"method": cfg.intervals, "residual_variance": s2, "fd_jacobians": n_fd}
+    uncertainty = {"method": cfg.intervals, "residual_variance": s2, "jacobian": pb.jacobian_mode,
+                   "fd_jacobians": n_fd}
     if cfg.intervals == "hac":
         cov, info = F.covariance_hac(J, r, len(trials), int(batch.t_meas.shape[1]))
         uncertainty.update(hac_bandwidth_samples=info["bandwidth"],

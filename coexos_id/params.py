@@ -31,14 +31,14 @@ import numpy as np
 
 from coexos_id import names
 from coexos_id.anthropometry import REFERENCE_HEIGHT_M, REFERENCE_WEIGHT_KG, arm_segments
+from coexos_id.forcelaws import HYSTERESIS_THRESHOLDS_M
 from coexos_id.kinematics import D0_MM, L0_MM, L2_MM
 
 FORMAT = "coexos-id/params"
 FORMAT_VERSION = 1
 
-# Fixed slip thresholds of the tissue's Maxwell-slip bank [m]: geometric from
-# 0.5 mm to 16 mm, covering skin shear (sub-mm) to strap slippage (cm).
-HYSTERESIS_THRESHOLDS_M = (0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3, 16e-3)
+# Fixed slip thresholds of the tissue's Maxwell-slip bank (forcelaws.HYSTERESIS_THRESHOLDS_M): geometric
+# from 0.5 mm to 16 mm, covering skin shear (sub-mm) to strap slippage (cm).
 N_HYSTERESIS = len(HYSTERESIS_THRESHOLDS_M)
 
 

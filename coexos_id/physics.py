@@ -22,7 +22,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from coexos_id import kinematics
+from coexos_id import forcelaws, kinematics
 from coexos_id.params import HYSTERESIS_THRESHOLDS_M, Params
 
 
@@ -118,17 +118,8 @@ class Layout:
 # Force laws
 
 def smooth_friction(v, coulomb, stribeck, v_eps, v_stribeck):
-    """Smoothed Coulomb + Stribeck friction [N or N*m] and its implicit slope. (n,) -> (n,), (n,)
-
-    ``f = -(coulomb + stribeck exp(-(v/v_s)^2)) tanh(v/v_eps)``; the slope returned
-    is ``max(0, -df/dv)``, the part that is safe to integrate implicitly.
-    """
-    mag = coulomb + stribeck * jnp.exp(-((v / v_stribeck) ** 2))
-    th = jnp.tanh(v / v_eps)
-    force = -mag * th
-    dmag = stribeck * jnp.exp(-((v / v_stribeck) ** 2)) * (-2.0 * v / v_stribeck**2)
-    slope = mag * (1.0 - th**2) / v_eps + dmag * th
-    return force, jnp.maximum(slope, 0.0)
+    """``forcelaws.smooth_friction`` in JAX: force [N or N*m] and implicit slope. (n,) -> (n,), (n,)"""
+    return forcelaws.smooth_friction(v, coulomb, stribeck, v_eps, v_stribeck, jnp)
 
 
 def spring_force(q, stiffness, preload):
@@ -149,30 +140,13 @@ def end_stop_force(q, lo, hi, stiffness, width):
 
 
 def play_update(slip, du, thresholds, smoothing, eps):
-    """One step of a smoothed Maxwell-slip / play-operator bank. (..., N), (...) -> (..., N)
-
-    Each element's deflection follows the input increment ``du`` while it is
-    inside ``[-r, r]`` and stops at the threshold in the direction of motion:
-    ``slip + du * g``, where the gain ``g`` falls from 1 to 0 over
-    ``[r - s, r + s]`` (a C1 smoothstep, ``s = smoothing * r``) in the current
-    direction of motion, blended over ``|du| ~ eps`` at reversals.  Properties:
-    no change at all when ``du = 0`` (no creep at rest), rate-independent, and
-    the deflection never exceeds ``r + s``.
-    """
-    s = smoothing * thresholds
-    du_ = du[..., None]
-
-    def gain(x):   # x: deflection in the direction of motion
-        t = jnp.clip((x - (thresholds - s)) / (2.0 * s), 0.0, 1.0)
-        return 1.0 - t * t * (3.0 - 2.0 * t)
-
-    forward = jax.nn.sigmoid(du_ / eps)
-    return slip + du_ * (forward * gain(slip) + (1.0 - forward) * gain(-slip))
+    """``forcelaws.play_update`` in JAX: one step of the Maxwell-slip bank. (..., N), (...) -> (..., N)"""
+    return forcelaws.play_update(slip, du, thresholds, smoothing, eps, jnp)
 
 
 def small_rotation_vector(r_rel):
-    """Rotation vector of a relative rotation, ``vee(R - R^T) / 2`` (exact to second order). (3,3) -> (3,)"""
-    return 0.5 * jnp.stack([r_rel[2, 1] - r_rel[1, 2], r_rel[0, 2] - r_rel[2, 0], r_rel[1, 0] - r_rel[0, 1]])
+    """``forcelaws.small_rotation_vector`` in JAX. (3,3) -> (3,)"""
+    return forcelaws.small_rotation_vector(r_rel, jnp)
 
 
 def humeral_elevation_rad(humerus_rot):
@@ -189,25 +163,9 @@ def girdle_force(q_gh, humerus_rot, l0_m, stiffness):
 
 
 def tissue_wrench(exo_pos, exo_rot, arm_pos, arm_rot, v_rel, w_rel, slip, axial_prev, tissue, cuff, cfg):
-    """Force and torque of the tissue on the arm at one cuff, in world axes.
-
-    ``v_rel``/``w_rel``: velocity of the arm strap relative to the exo cuff (world, (3,)).
-    Returns ``(force (3,), torque (3,), new slip (N,), axial (scalar), local force (3,))``.
-    The cuff frame's z axis is the segment axis.
-    """
-    d_local = exo_rot.T @ (arm_pos - exo_pos)
-    v_local = exo_rot.T @ v_rel
-    axial = d_local[2]
-    thresholds = jnp.asarray(HYSTERESIS_THRESHOLDS_M, dtype=d_local.dtype)
-    new_slip = play_update(slip, axial - axial_prev, thresholds, cfg.slip_smoothing, cfg.slip_direction_eps_m)
-    f_axial = (tissue.hysteresis_n_per_m[cuff] @ new_slip + tissue.elastic_n_per_m[cuff] * axial
-               + tissue.viscous_n_s_per_m[cuff] * v_local[2])
-    f_radial = tissue.radial_stiffness_n_per_m[cuff] * d_local[:2] + tissue.radial_damping_n_s_per_m[cuff] * v_local[:2]
-    f_local = -jnp.concatenate([f_radial, f_axial[None]])
-    theta = small_rotation_vector(exo_rot.T @ arm_rot)
-    k_rot = jnp.stack([tissue.tilt_nm_per_rad[cuff], tissue.tilt_nm_per_rad[cuff], tissue.torsion_nm_per_rad[cuff]])
-    t_local = -(k_rot * theta + tissue.rotational_damping_nm_s_per_rad[cuff] * (exo_rot.T @ w_rel))
-    return exo_rot @ f_local, exo_rot @ t_local, new_slip, axial, f_local
+    """``forcelaws.tissue_wrench`` in JAX with the smoothing of ``cfg``: (force, torque, slip, axial, local force)."""
+    return forcelaws.tissue_wrench(exo_pos, exo_rot, arm_pos, arm_rot, v_rel, w_rel, slip, axial_prev, tissue, cuff,
+                                   cfg.slip_smoothing, cfg.slip_direction_eps_m, jnp)
 
 
 def sensor_torque_nm(drive_torque_nm, w_rad_s, acc_rad_s2, drives):

@@ -8,7 +8,6 @@ called with NumPy arrays), so a disagreement can only come from MuJoCo vs MJX.
 
 from __future__ import annotations
 
-import copy
 import functools
 
 import jax

@@ -115,7 +115,9 @@ def write_report(result, cfg, out_dir: Path) -> Path:
     unc = getattr(result, "uncertainty", {}) or {}
     method = {"hac": "a Newey-West (HAC) sandwich over time: residuals are autocorrelated",
               "gauss-newton": "the Gauss-Newton covariance"}.get(unc.get("method"), "the Gauss-Newton covariance")
-    if unc.get("fd_jacobians"):
+    if unc.get("jacobian") == "fd":
+        method += "; slopes by central differences (jacobian = \"fd\")"
+    elif unc.get("fd_jacobians"):
         method += "; slopes by central differences (the cost was rough on the way)"
     trials_html = "".join(
         f"<h3>{html.escape(tr.trial_id)}</h3><img src='{n}'><img src='{lp}'>" for tr, n, lp in figs)

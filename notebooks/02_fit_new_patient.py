@@ -70,11 +70,11 @@ print(f"size {SIZE}; outputs in {OUT}")
 # %% [markdown]
 # ## The prior: the device's bench calibration and the population
 #
-# `demo.load_prior` reads it the way `coexos-id fit --prior` does: a complete parameter set, and the
+# `fitting.load_prior` reads it the way `coexos-id fit --prior` does: a complete parameter set, and the
 # spread (`cohort` -> `std`) of every participant parameter that has one.
 
 # %%
-prior, prior_std = demo.load_prior(PRIOR)
+prior, prior_std = fitting.load_prior(PRIOR)
 doc = json.loads(PRIOR.read_text())
 for n in ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n", "drives.R2.coulomb_nm"):
     e = doc["parameters"][n]

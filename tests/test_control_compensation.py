@@ -1,4 +1,4 @@
-"""The controller's model: NumPy twins of the physics, the GH table, Pinocchio terms against MuJoCo,
+"""The controller's model: the force laws in NumPy equal to JAX, the GH table, Pinocchio terms against MuJoCo,
 J^T against virtual work, and the rest prediction against the C-MuJoCo plant held by its brakes."""
 
 import dataclasses
@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from coexos_id import kinematics, model, names, physics, protocol
+from coexos_id import forcelaws, kinematics, model, names, physics, protocol
 from coexos_id.control import compensation as comp_lib
 from coexos_id.control.compensation import Compensator
 from coexos_id.params import HYSTERESIS_THRESHOLDS_M
@@ -18,17 +18,17 @@ from coexos_id.reference import ReferenceSimulator
 from coexos_id.sim import Simulator
 
 
-def test_play_update_twin_equals_physics():
+def test_play_update_in_numpy_equals_jax():
     rng = np.random.default_rng(1)
     thr = np.asarray(HYSTERESIS_THRESHOLDS_M)
     for _ in range(50):
         slip = rng.uniform(-1.2, 1.2, 6) * thr
         du = float(rng.choice([0.0, 1e-9, -3e-8]) + rng.normal(0, 2e-3))
         want = physics.play_update(jnp.asarray(slip), jnp.asarray(du), jnp.asarray(thr), 0.1, 1e-7)
-        np.testing.assert_allclose(comp_lib.play_update(slip, du, thr, 0.1, 1e-7), np.asarray(want), atol=1e-15)
+        np.testing.assert_allclose(forcelaws.play_update(slip, du, thr, 0.1, 1e-7), np.asarray(want), atol=1e-15)
 
 
-def test_tissue_wrench_and_friction_twins_equal_physics(default_params, sim_config):
+def test_tissue_wrench_and_friction_in_numpy_equal_jax(default_params, sim_config):
     rng = np.random.default_rng(2)
     t = default_params.participant.tissue
     tn = comp_lib.TissueArrays(**{f.name: np.asarray(getattr(t, f.name)) for f in dataclasses.fields(t)})
@@ -37,7 +37,7 @@ def test_tissue_wrench_and_friction_twins_equal_physics(default_params, sim_conf
         R2 = R1 @ _small_rot(rng.normal(0, 0.1, 3))
         args = (rng.normal(0, 0.1, 3), R1, rng.normal(0, 0.1, 3), R2, rng.normal(0, 0.05, 3), rng.normal(0, 0.5, 3),
                 rng.uniform(-1, 1, 6) * 1e-3, float(rng.normal(0, 1e-2)))
-        got = comp_lib.tissue_wrench(*args, tn, cuff, float(sim_config.slip_smoothing),
+        got = forcelaws.tissue_wrench(*args, tn, cuff, float(sim_config.slip_smoothing),
                                      float(sim_config.slip_direction_eps_m))
         want = physics.tissue_wrench(*[jnp.asarray(a) for a in args], t, cuff, sim_config)
         for g, w in zip(got, want):
@@ -45,7 +45,7 @@ def test_tissue_wrench_and_friction_twins_equal_physics(default_params, sim_conf
     v = rng.normal(0, 0.05, 5)
     dr = default_params.device.drives
     f, _ = physics.smooth_friction(jnp.asarray(v), dr.coulomb_nm, dr.stribeck_nm, 0.05, 0.01)
-    np.testing.assert_allclose(comp_lib.smooth_friction(v, np.asarray(dr.coulomb_nm), np.asarray(dr.stribeck_nm), 0.05, 0.01),
+    np.testing.assert_allclose(forcelaws.smooth_friction(v, np.asarray(dr.coulomb_nm), np.asarray(dr.stribeck_nm), 0.05, 0.01)[0],
                                np.asarray(f), atol=1e-13)
 
 

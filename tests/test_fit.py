@@ -63,7 +63,7 @@ def recovery(fit_sim):
     trials = _trials(fit_sim, truth, ("I", "III"), seed=7)
     cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
-                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10)
+                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd")
     result = fitting.run_fit(trials, cfg, progress=False, sim=fit_sim)
     return truth, result, cfg
 
@@ -82,23 +82,23 @@ def test_recovers_friction_and_shoulder(recovery):
     rel = _relative_errors(recovery)
     assert rel["sliders.P3.coulomb_n"] < 0.10                  # friction within 10 %
     assert rel["shoulder.l0_m"] < 0.02
-    # Not `converged`: the fixture stops at its 14-iteration cap while the cost still falls by 5e-4
-    # per iteration; test_fit_reaches_the_optimum checks where it ended instead.
+    assert recovery[1].converged          # measured: 11 iterations, relative cost decrease < 1e-6
 
 
 def test_fit_reaches_the_optimum(recovery, fit_sim):
     """The fit ends at or below the cost of the truth, and near the noise floor.
 
     At a 2 ms step it stopped at 6,396 against 4,381 at the truth (fit/README.md "Time step"): P3's
-    stick-slip was under-resolved and the cost rough.  At 1 ms with tolerance 1e-3 it stopped at
-    4,724 after 8 iterations, crawling along the P3-spring/tissue valley (singular values
-    100 / 25 / 4.5 / 0.026); it needs the 14 iterations at tolerance 1e-6 of the fixture.  The truth's own cost is above the noise floor
-    (0.5 chi^2 of n residuals: n/2 +- sqrt(n/2)) by what the drive feed-forward cannot reproduce
-    (fit/README.md); the end cost may be below the truth's by that much, no more.
+    stick-slip was under-resolved and the cost rough.  At 1 ms with exact JVPs it stalled above the
+    truth (4,724 after 8 iterations at tolerance 1e-3, 4,399 after 14 at 1e-6, crawling along the
+    P3-spring/tissue valley: singular values 100 / 25 / 4.5 / 0.026); with the fixture's central
+    differences it converges in 11 iterations to 4,357.6 against 4,359 at the truth (fit/README.md
+    "Jacobians").  The truth's own cost is above the noise floor (0.5 chi^2 of n residuals:
+    n/2 +- sqrt(n/2)) by what the drive feed-forward cannot reproduce (fit/README.md); the end cost
+    may be below the truth's by that much, no more.
     """
     truth, res, cfg = recovery
-    at_truth = fitting.run_fit(res.trials, dataclasses.replace(cfg, max_iterations=0, jacobian="fd"),
-                               base=truth, progress=False, sim=fit_sim).cost_history[0]
+    at_truth = fitting.build_problem(res.trials, cfg, base=truth, sim=fit_sim).cost()
     n = np.count_nonzero(res.residuals_by_trial)           # padding carries zero weight
     end = res.cost_history[-1]
     print(f"end cost {end:.1f}, at the truth {at_truth:.1f}, noise floor {n / 2:.0f}; history",
@@ -109,19 +109,20 @@ def test_fit_reaches_the_optimum(recovery, fit_sim):
 
 
 def test_recovers_spring_and_tissue(recovery):
-    """Issue 4: spring stiffness within 2 %; the tissue in series with it within 10 % (at 2 ms: 4.2 % / 10.7 %)."""
+    """Issue 4: spring stiffness within 2 %; the tissue in series with it within 10 % (at 2 ms: 4.2 % / 10.7 %;
+    at 1 ms: 0.34 / 0.61 % with exact JVPs after 14 iterations, 0.003 / 0.10 % with central differences)."""
     rel = _relative_errors(recovery)
     assert rel["sliders.P3.stiffness_n_per_m"] < 0.02          # stiffness within 2 %
     assert rel["tissue.upper_arm.elastic_n_per_m"] < 0.10
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "known shortfall (issue 4), measured 2026-12-14 at 1 ms, 14 iterations: the Newey-West intervals "
-    "(1.0-1.4x the Gauss-Newton ones, 0.2-1.2 % wide) cover the truth for 1 of 4 parameters (P3 "
-    "Coulomb); errors 0.34 / 0.03 / 0.61 / 0.37 % (P3 stiffness, P3 Coulomb, tissue, l0), 2-3 standard "
-    "errors each.  The fit is at the optimum (cost 4,399 against 4,359 at the truth), but the truth's "
-    "own cost is 1.3x the noise floor (3,360): what the drive feed-forward does not reproduce, mostly "
-    "in T2, a model error that the intervals do not include; see fit/README.md 'Time step'."))
+    "known shortfall (issue 4), measured 2026-12-14 at 1 ms with central differences (11 iterations, "
+    "converged): the Newey-West intervals (0.11-0.69 % wide) cover the truth for 3 of 4 parameters; "
+    "errors +0.003 / +0.016 / -0.10 / -0.079 % (P3 stiffness, P3 Coulomb, tissue, l0), l0's interval "
+    "[-0.134 %, -0.024 %] misses it.  The truth's own cost is 1.3x the noise floor (3,360): what the "
+    "drive feed-forward does not reproduce, mostly in T2, a model error that the intervals do not "
+    "include; see fit/README.md 'Uncertainty'."))
 def test_confidence_intervals_cover_the_truth(recovery):
     """95 % intervals contain the truth for >= 80 % of the parameters, and are not uselessly wide."""
     truth, res, _ = recovery
@@ -193,6 +194,23 @@ def test_bad_recipes_are_refused(tmp_path):
         fitting.FitConfig.load(bad)
 
 
+def test_prior_files_are_read_with_their_cohort_spread(tmp_path):
+    """``--prior``: the parameters and each participant parameter's cohort std; a bad spread is named."""
+    good = P.save(P.default_params(), tmp_path / "prior.json", extra={"cohort": {
+        "tissue.upper_arm.elastic_n_per_m": {"mean": 120.0, "std": 12.5, "unit": "N/m"},
+        "shoulder.l0_m": {"mean": 0.18, "std": None, "unit": "m"}}})
+    p, std = fitting.load_prior(good)
+    assert std == {"tissue.upper_arm.elastic_n_per_m": 12.5}
+    assert P.to_flat(p) == P.to_flat(P.default_params())
+    bad = P.save(P.default_params(), tmp_path / "bad.json", extra={"cohort": {
+        "shoulder.l0_m": {"mean": 0.18, "std": "wide", "unit": "m"}}})
+    with pytest.raises(fitting.FitError, match=r"bad.json: cohort.shoulder.l0_m.std must be a non-negative"):
+        fitting.load_prior(bad)
+    worse = P.save(P.default_params(), tmp_path / "worse.json", extra={"cohort": [1, 2]})
+    with pytest.raises(fitting.FitError, match="worse.json: 'cohort' must map"):
+        fitting.load_prior(worse)
+
+
 def test_sandwich_intervals_are_honest_for_correlated_residuals():
     """Smooth residuals (model error) make s^2 (J^T J)^-1 too narrow; the HAC sandwich is not, nor too wide.
 
@@ -250,12 +268,12 @@ def test_feedforward_reference_inverts_the_drive_loop():
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("COEXOS_SLOW_TESTS") != "1",
-                    reason="about 3x the recovery fixture's fit (~50 min here); set COEXOS_SLOW_TESTS=1 to run")
+                    reason="3x the recovery fixture's fit (~30 min here); set COEXOS_SLOW_TESTS=1 to run")
 def test_recovery_and_coverage_over_repeated_seeds(fit_sim):
     """Issue 4's criteria over fresh truths and noise: springs 2 %, friction 10 %, CIs cover >= 90 %."""
     cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
-                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10)
+                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd")
     covered, rel = [], []
     for truth_seed, noise_seed in ((101, 11), (202, 22), (303, 33)):
         truth = _truth(truth_seed)

@@ -217,7 +217,7 @@ def main(argv=None) -> int:
                           f"  eff. R2 {r['effective_r2_nm']:5.2f} N*m  phi {r['phi_deg'][0]:.0f}-{r['phi_deg'][1]:.0f} deg"
                           f"  [{r['wall_s']:.0f} s]" + (f"  events: {r['events']}" if r["events"] else ""))
         out["B"] = [dict(v) for v in runs.values()]
-        print(f"\n  reduction against the uncompensated run with the passive joints locked:")
+        print("\n  reduction against the uncompensated run with the passive joints locked:")
         print(f"  {'':34s}{'|F|':>8}{'radial':>8}{'axial':>8}{'eff. R2':>9}")
         for mode in ("transparent", "passive"):
             base = runs[(mode, False, False)]

@@ -230,8 +230,35 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
                 rs.append(np.asarray(cols[0][0], float))
                 js.append(np.stack([np.asarray(c[1], float) for c in cols], axis=-1))
             return np.concatenate(rs), (np.concatenate(js) if with_jac else None)
+    elif mode == "fd":
+        # Central differences from the compiled residual alone (as `jacobian = "fd"` of coexos-id fit):
+        # vmapped over trials on an accelerator, a loop over trials on a CPU; 2n residual calls.
+        from coexos_id.fitting import FitConfig
+        h = FitConfig.fd_step
+        on_cpu = jax.default_backend() == "cpu"
+        if on_cpu:
+            args1 = (qpos0[0], ctrl[0], meas[0], w[0])
+            res_c = jax.jit(residual).lower(ua, mx, *args1).compile()
+        else:
+            res_c = jax.jit(jax.vmap(residual, in_axes=(None, None, 0, 0, 0, 0))).lower(
+                ua, mx, qpos0, ctrl, meas, w).compile()
+
+        def residual_all(u):
+            u = jnp.asarray(u, fdt)
+            if not on_cpu:
+                return np.asarray(res_c(u, mx, qpos0, ctrl, meas, w), float).reshape(-1)
+            return np.concatenate([np.asarray(res_c(u, mx, qpos0[k], ctrl[k], meas[k], w[k]), float)
+                                   for k in range(len(trials))])
+
+        def evaluate(u, with_jac):
+            r = residual_all(u)
+            if not with_jac:
+                return r, None
+            eye = h * np.eye(n)
+            return r, np.stack([(residual_all(u + eye[i]) - residual_all(u - eye[i])) / (2 * h)
+                                for i in range(n)], axis=-1)
     else:
-        raise SystemExit(f"error: --jacobian must be auto, vmap, vmap-trials or loop, got {mode!r}")
+        raise SystemExit(f"error: --jacobian must be auto, vmap, vmap-trials, loop or fd, got {mode!r}")
     t_compiled = time.perf_counter()
     print(f"  coexos-id: compiled in {t_compiled - t_start:.1f} s ({mode})", flush=True)
 
@@ -362,10 +389,11 @@ def parse_args(argv=None):
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="mujoco.sysid rollout threads (all cores)")
     ap.add_argument("--sysid-residual", choices=("batched", "per-trial"), default="batched",
                     help="batched: all trials in one mujoco.rollout call; per-trial: build_residual_fn")
-    ap.add_argument("--jacobian", choices=("auto", "vmap", "vmap-trials", "loop"), default="auto",
+    ap.add_argument("--jacobian", choices=("auto", "vmap", "vmap-trials", "loop", "fd"), default="auto",
                     help="coexos-id Jacobians: vmap = vmap over trials and jacfwd columns (GPU); "
                          "vmap-trials = vmap over trials, one JVP per column; loop = per trial and column "
-                         "(CPU); auto: loop on a CPU, vmap otherwise")
+                         "(CPU); fd = central differences from the compiled residual (no JVP); "
+                         "auto: loop on a CPU, vmap otherwise")
     prec = ap.add_mutually_exclusive_group()
     prec.add_argument("--x64", dest="x64", action="store_true", default=None, help="float64 MJX (CPU default)")
     prec.add_argument("--no-x64", dest="x64", action="store_false", help="float32 MJX (accelerator default)")

@@ -82,7 +82,7 @@ def main() -> None:
         batch_p = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), p)
         many = jax.jit(jax.vmap(sim.rollout, in_axes=(0, None, None, None, None)))
         t = best(lambda: jax.block_until_ready(many(batch_p, cond, q, qd, cfg)))
-        rows.append((f"MJX rollout (jit + vmap over parameter sets)", b, b * n / t))
+        rows.append(("MJX rollout (jit + vmap over parameter sets)", b, b * n / t))
 
     c_bare = {b: r for name, b, r in rows if name.startswith("C mujoco.rollout")}
     print(f"{'runner':58s} {'batch':>6s} {'steps/s':>12s} {'vs C bare':>10s}")

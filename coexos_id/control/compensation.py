@@ -19,8 +19,8 @@ Everything the controller does not measure is estimated from the identified mode
 * the support wrenches are the statically admissible cuff and girdle forces of least
   complementary energy (tissue and girdle compliances), i.e. the linear-elastic distribution
   of the arm's weight over its supports (Menabrea's theorem);
-* the misalignment wrenches are those of the tissue model (the NumPy twin of
-  ``physics.tissue_wrench``, Maxwell-slip state carried between cycles) at the predicted strap
+* the misalignment wrenches are those of the tissue model (``forcelaws.tissue_wrench`` in
+  NumPy, the law the MJX model uses; Maxwell-slip state carried between cycles) at the predicted strap
   positions.
 
 A property of the Co-Exos geometry worth knowing: R1-R3 intersect at the exoskeleton's shoulder
@@ -41,36 +41,9 @@ import numpy as np
 import pinocchio as pin
 
 from coexos_id import names
+from coexos_id.forcelaws import HYSTERESIS_THRESHOLDS_M, smooth_friction, tissue_wrench
 
-# Fixed thresholds of the tissue's Maxwell-slip bank [m]; equal to params.HYSTERESIS_THRESHOLDS_M
-# (checked by the tests; not imported here so that this module does not import JAX).
-HYSTERESIS_THRESHOLDS_M = np.array((0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3, 16e-3))
 GH_TABLE_STEP_DEG = 0.05
-
-
-# ---------------------------------------------------------------------------
-# NumPy twins of physics.py force laws (tested equal to the JAX originals)
-
-def smooth_friction(v, coulomb, stribeck, v_eps, v_stribeck):
-    """Force part of ``physics.smooth_friction`` [N*m]: ``-(c + s exp(-(v/vs)^2)) tanh(v/v_eps)``."""
-    return -(coulomb + stribeck * np.exp(-((v / v_stribeck) ** 2))) * np.tanh(v / v_eps)
-
-
-def play_update(slip, du, thresholds, smoothing, eps):
-    """``physics.play_update``: one step of the smoothed Maxwell-slip bank. (N,), () -> (N,)"""
-    s = smoothing * thresholds
-
-    def gain(x):
-        t = np.minimum(np.maximum((x - (thresholds - s)) / (2.0 * s), 0.0), 1.0)
-        return 1.0 - t * t * (3.0 - 2.0 * t)
-
-    forward = 0.5 * (1.0 + math.tanh(0.5 * du / eps))     # = sigmoid(du / eps), overflow-free
-    return slip + du * (forward * gain(slip) + (1.0 - forward) * gain(-slip))
-
-
-def small_rotation_vector(r_rel):
-    """``physics.small_rotation_vector``: ``vee(R - R^T) / 2``. (3,3) -> (3,)"""
-    return 0.5 * np.array([r_rel[2, 1] - r_rel[1, 2], r_rel[0, 2] - r_rel[2, 0], r_rel[1, 0] - r_rel[0, 1]])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,26 +57,6 @@ class TissueArrays:
     torsion_nm_per_rad: np.ndarray
     tilt_nm_per_rad: np.ndarray
     rotational_damping_nm_s_per_rad: np.ndarray
-
-
-def tissue_wrench(exo_pos, exo_rot, arm_pos, arm_rot, v_rel, w_rel, slip, axial_prev, tissue: TissueArrays,
-                  cuff: int, slip_smoothing: float, slip_eps: float):
-    """``physics.tissue_wrench`` in NumPy: force and torque on the arm at one cuff (world axes).
-
-    Returns ``(force (3,), torque (3,), new slip (N,), axial, local force (3,))``.
-    """
-    d_local = exo_rot.T @ (arm_pos - exo_pos)
-    v_local = exo_rot.T @ v_rel
-    axial = d_local[2]
-    new_slip = play_update(slip, axial - axial_prev, HYSTERESIS_THRESHOLDS_M, slip_smoothing, slip_eps)
-    f_axial = (tissue.hysteresis_n_per_m[cuff] @ new_slip + tissue.elastic_n_per_m[cuff] * axial
-               + tissue.viscous_n_s_per_m[cuff] * v_local[2])
-    f_radial = tissue.radial_stiffness_n_per_m[cuff] * d_local[:2] + tissue.radial_damping_n_s_per_m[cuff] * v_local[:2]
-    f_local = -np.array([f_radial[0], f_radial[1], f_axial])
-    theta = small_rotation_vector(exo_rot.T @ arm_rot)
-    k_rot = np.array([tissue.tilt_nm_per_rad[cuff], tissue.tilt_nm_per_rad[cuff], tissue.torsion_nm_per_rad[cuff]])
-    t_local = -(k_rot * theta + tissue.rotational_damping_nm_s_per_rad[cuff] * (exo_rot.T @ w_rel))
-    return exo_rot @ f_local, exo_rot @ t_local, new_slip, axial, f_local
 
 
 def _np_tree(obj):
@@ -168,7 +121,7 @@ class Compensator:
 
     ``locked`` (6,) and ``strapped`` (2,) as in ``physics.Condition``.  The unmeasured state (passive
     joints, GH, arm) is the quasi-static equilibrium of the relaxed arm strapped to the exoskeleton
-    at the measured R1-R5 angles, without the arm's weight: tissue (the NumPy twin of the physics),
+    at the measured R1-R5 angles, without the arm's weight: tissue (``forcelaws`` in NumPy),
     slider springs and preloads, the exoskeleton's own weight on the passive joints, and the shoulder
     girdle pulling the GH towards Eq. 5.  Each call takes ``n_iter`` Newton steps from the previous
     solution (the pose moves little between cycles); the arm's weight is then distributed over the
@@ -178,9 +131,6 @@ class Compensator:
     def __init__(self, p, *, side: str = "right", sex: str = "male", locked=None, strapped=(1.0, 1.0),
                  friction_w_eps_rad_s: float = 0.05, workdir: str | Path | None = None):
         from coexos_id import kinematics, model, physics
-        from coexos_id.params import HYSTERESIS_THRESHOLDS_M as thr
-        if not np.allclose(thr, HYSTERESIS_THRESHOLDS_M):
-            raise RuntimeError("params.HYSTERESIS_THRESHOLDS_M changed; update control/compensation.py")
         self.side, self.sex = side, sex
         self.locked = np.ones(6) if locked is None else np.asarray(locked, float)
         self.strapped = np.asarray(strapped, float)
@@ -465,7 +415,7 @@ class Compensator:
     def friction(self, w) -> np.ndarray:
         """Drive friction to overcome at velocity ``w`` [rad/s] (minus the friction force). (5,)"""
         w = np.asarray(w, float)
-        return -smooth_friction(w, self.coulomb, self.stribeck, self.w_eps, self.w_stribeck) + self.viscous * w
+        return -smooth_friction(w, self.coulomb, self.stribeck, self.w_eps, self.w_stribeck)[0] + self.viscous * w
 
     def support(self, est: Estimate, ev: "_Eval") -> np.ndarray:
         """Cuff wrenches on the arm (2, 6) that carry the arm's weight: the linear elastic response of

@@ -50,7 +50,8 @@ import numpy as np
 
 from coexos_id import names
 from coexos_id.control import cia402
-from coexos_id.control.compensation import _np_tree, tissue_wrench, TissueArrays
+from coexos_id.control.compensation import _np_tree, TissueArrays
+from coexos_id.forcelaws import tissue_wrench
 from coexos_id.control.profile import DeviceProfile
 
 log = logging.getLogger(__name__)
