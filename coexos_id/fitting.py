@@ -42,6 +42,13 @@ PARTICIPANT_PREFIXES = ("tissue.", "shoulder.")
 COARSEST_RESOLVED_STEP_S = 1e-3
 
 
+# First-order optimisers of optax that a recipe may name (``optimizer = "adam"``): each is called as
+# ``optax.NAME(learning_rate)`` and steps on the gradient ``J^T r`` of the recipe's Jacobian.
+OPTAX_OPTIMIZERS = ("adam", "adamw", "nadam", "adabelief", "rmsprop", "sgd")
+OPTIMIZERS = ("levenberg-marquardt",) + OPTAX_OPTIMIZERS
+OPTAX_PATIENCE = 50         # iterations without a gain of `tolerance` after which an optax fit stops
+
+
 class FitError(ValueError):
     """A fit that cannot be set up or run; the message says what to change."""
 
@@ -73,6 +80,8 @@ class FitConfig:
     fd_step: float = 1e-2                # central-difference step where the exact Jacobian explodes (0: never)
     jacobian_blowup: float = 1e3         # ... i.e. a column grows past this factor of its start value
     intervals: str = "hac"               # "hac": Newey-West sandwich; "gauss-newton": s^2 (J^T J)^-1
+    optimizer: str = "levenberg-marquardt"   # or a first-order optax optimiser (OPTAX_OPTIMIZERS) on J^T r
+    learning_rate: float = 0.02          # optax optimisers: step size (unconstrained units for adam & co.)
 
     @classmethod
     def load(cls, path: Path | str) -> "FitConfig":
@@ -101,6 +110,8 @@ class FitConfig:
                 raise FitError(f"{path}: [fit] {k} must be a number, got {v!r}")
             elif k == "intervals" and v not in ("hac", "gauss-newton"):
                 raise FitError(f"{path}: [fit] intervals must be 'hac' or 'gauss-newton', got {v!r}")
+            elif k == "optimizer" and v not in OPTIMIZERS:
+                raise FitError(f"{path}: [fit] optimizer must be one of {list(OPTIMIZERS)}, got {v!r}")
             elif k == "jacobian" and v not in F.JACOBIAN_MODES:
                 raise FitError(f"{path}: [fit] jacobian must be one of {list(F.JACOBIAN_MODES)}, got {v!r}")
             elif "bool" in str(want) and not isinstance(v, bool):
@@ -290,12 +301,12 @@ class Problem:
     fd_step: float
 
     def evaluate(self, u, jacobian: str | None = None):
-        """``(r, J, r_by_trial)``; ``jacobian``: None, ``"exact"`` (the recipe's mode) or ``"fd"``."""
+        """``(r, J, r_by_trial)``; ``jacobian``: None, ``"recipe"`` (the recipe's mode) or ``"fd"``."""
         cols = [self.layout.trial_columns(i) for i in range(len(self.trials))]
         U = np.stack([u[c] for c in cols])
         r_t = np.asarray(self.residuals_fn(U, self.batch))
         J_t = None
-        if jacobian == "exact":
+        if jacobian == "recipe":
             J_t = np.asarray(self.jacobians_fn(U, self.batch))
         elif jacobian == "fd":
             J_t = F.central_differences(self.residuals_fn, U, self.batch, self.fd_step)
@@ -405,7 +416,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     u = pb.u0
 
     def evaluate(u, with_jacobian):
-        return pb.evaluate(u, "exact" if with_jacobian else None)
+        return pb.evaluate(u, "recipe" if with_jacobian else None)
 
     lam, history, it0 = cfg.lambda0, [], 0
     if resume and checkpoint is not None and checkpoint.exists():
@@ -442,7 +453,11 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     converged = False
     it = it0
     use_fd = False
-    for it in range(it0, cfg.max_iterations):
+    lm_iterations = range(it0, cfg.max_iterations)
+    if cfg.optimizer != "levenberg-marquardt":
+        u, r, J, r_t, history, it, converged = _optax_minimize(pb, cfg, u, r, J, r_t, history, it0, bar, checkpoint)
+        cost, lm_iterations = 0.5 * float(r @ r), ()
+    for it in lm_iterations:
         if guard and (use_fd or not sane(J)):
             # Forward-mode tangents grow without bound where the stick-slip of a slider turns chaotic
             # (fit/README.md, "Uncertainty"): the exact derivative of that point is useless for a step,
@@ -523,6 +538,46 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     rms = _residual_rms(r_t, batch, cfg)
     return FitResult(layout, u, x, ci, cov, corr, history, it + 1 - it0 if history else 0, converged, rms,
                      weak, s, time.perf_counter() - t_start, by_part, r_t, trials, uncertainty)
+
+
+def _optax_minimize(pb: Problem, cfg: FitConfig, u, r, J, r_t, history, it0, bar, checkpoint):
+    """``cfg.optimizer`` of optax on the cost ``0.5 |r|^2``, gradient ``J^T r``; keeps the best point.
+
+    Stops after ``cfg.max_iterations``, or when the best cost has not fallen by a relative
+    ``cfg.tolerance`` in ``OPTAX_PATIENCE`` iterations (converged): a first-order method with a
+    constant rate overshoots along stiff directions, so its cost rises for a while between gains.  A resumed fit restarts the optimiser's
+    moments from zero (the checkpoint holds the point, not the optimiser state).
+    Returns ``(u, r, J, r_by_trial, history, last iteration, converged)`` at the best point.
+    """
+    import optax
+    opt = getattr(optax, cfg.optimizer)(cfg.learning_rate)
+    state = opt.init(np.asarray(u))
+    cost = best_cost = 0.5 * float(r @ r)
+    best = (u, r, J, r_t)
+    last_gain, converged, it = it0, False, it0
+    for it in range(it0, cfg.max_iterations):
+        updates, state = opt.update(J.T @ r, state, u)
+        u = np.asarray(optax.apply_updates(u, updates), float)
+        r, J, r_t = pb.evaluate(u, "recipe")
+        cost = 0.5 * float(r @ r) if np.all(np.isfinite(r)) and np.all(np.isfinite(J)) else math.inf
+        if not math.isfinite(cost):
+            log.warning("iteration %d: the simulation diverged at the %s step; keeping the best point "
+                        "(lower learning_rate)", it + 1, cfg.optimizer)
+            break
+        history.append(cost)
+        if cost < best_cost * (1 - cfg.tolerance):
+            last_gain = it
+        if cost < best_cost:
+            best_cost, best = cost, (u, r, J, r_t)
+        if checkpoint is not None:
+            P.write_json_atomic(checkpoint, {"labels": pb.layout.labels(), "u": best[0].tolist(),
+                                             "lambda": cfg.lambda0, "history": history, "iteration": it + 1})
+        bar(it + 1, cost, cfg.learning_rate)
+        if it - last_gain >= OPTAX_PATIENCE:
+            converged = True
+            break
+    u, r, J, r_t = best
+    return u, r, J, r_t, history, it, converged
 
 
 def _specs(names):

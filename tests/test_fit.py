@@ -184,6 +184,67 @@ def test_central_difference_jacobians_match_the_exact_ones(fit_sim):
     assert a.singular_values.min() > 0
 
 
+def test_optax_minimiser_finds_the_least_squares_solution():
+    """The optax path (``optimizer = "adam"``) on an ill-conditioned linear least-squares problem.
+
+    It reaches ``lstsq``'s solution, keeps the best point when the model diverges (NaN), and stops
+    once the best cost has not fallen by ``tolerance`` for ``OPTAX_PATIENCE`` iterations.
+    """
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(40, 3)) * np.array([10.0, 1.0, 0.1])        # condition number ~100
+    b = A @ np.array([0.3, -0.7, 1.2]) + rng.normal(0, 0.01, 40)
+    want = np.linalg.lstsq(A, b, rcond=None)[0]
+
+    class Linear:
+        layout = F.FitLayout((), (), (), (), (), ())
+        calls = 0
+        nan_at = None
+
+        def evaluate(self, u, jacobian=None):
+            self.calls += 1
+            r = A @ u - b
+            if self.nan_at is not None and self.calls >= self.nan_at:
+                r = r * np.nan
+            return r, A.copy(), r[None]
+
+    cfg = fitting.FitConfig(optimizer="adam", learning_rate=0.05, max_iterations=3000, tolerance=1e-12)
+    pb = Linear()
+    u0 = np.zeros(3)
+    r0, J0, rt0 = pb.evaluate(u0)
+    u, r, J, r_t, history, it, converged = fitting._optax_minimize(pb, cfg, u0, r0, J0, rt0, [0.5 * r0 @ r0], 0,
+                                                                   lambda *a: None, None)
+    np.testing.assert_allclose(u, want, atol=1e-3)
+    assert converged and it < cfg.max_iterations - 1            # stopped by the 10-iteration rule
+    assert 0.5 * float(r @ r) == pytest.approx(min(history))     # the best point, not the last
+    pb = Linear()
+    pb.nan_at = 30
+    u, r, *_ = fitting._optax_minimize(pb, cfg, u0, r0, J0, rt0, [0.5 * r0 @ r0], 0, lambda *a: None, None)
+    assert np.all(np.isfinite(u)) and np.all(np.isfinite(r))     # diverged at call 30: the best point stays
+    assert 0.5 * float(r @ r) < 0.5 * float(r0 @ r0)
+
+
+def test_fit_with_an_optax_optimiser(fit_sim, tmp_path):
+    """``coexos-id fit`` with ``optimizer = "adam"``: the recipe is read, the steps lower the cost,
+    the best point's residuals are reported and the recipe is recorded (4 Adam steps on the 1 s slice
+    of Experiment III of the Jacobian test; measured over 60 steps: 1,568 -> 1,458 where 12 of
+    Levenberg-Marquardt stopped at 1,527 on this weakly informative slice)."""
+    raw = _trials(fit_sim, _truth(), ("III",), seed=3)[0]
+    raw = dataclasses.replace(raw, columns={k: v[:100] for k, v in raw.columns.items()})
+    recipe = tmp_path / "adam.toml"
+    recipe.write_text('[fit]\noptimizer = "adam"\nlearning_rate = 0.05\nmax_iterations = 4\n'
+                      'jacobian = "fd"\nfit_offsets = false\nintervals = "gauss-newton"\n')
+    cfg = dataclasses.replace(fitting.FitConfig.load(recipe), device=FITTED_DEVICE, participant=FITTED_PARTICIPANT,
+                              displacement_noise_m=NOISE_D, torque_noise_nm=NOISE_T)
+    res = fitting.run_fit([raw], cfg, progress=False, sim=fit_sim)
+    h = res.cost_history
+    print("adam history", np.round(h, 1))
+    assert len(h) == 5 and res.iterations == 4
+    assert np.all(np.diff(h) < 0) and h[-1] < 0.98 * h[0]       # 1,568 -> 1,516 measured
+    assert 0.5 * float(np.sum(res.residuals_by_trial ** 2)) == pytest.approx(min(h))
+    doc = fitting.results_document(res, cfg)
+    assert doc["diagnostics"]["config"]["optimizer"] == "adam"
+
+
 def test_bad_recipes_are_refused(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[fit]\ndevice = ["sliders.P9.*"]\n')
@@ -191,6 +252,9 @@ def test_bad_recipes_are_refused(tmp_path):
         fitting.run_fit([fitting.RawTrial("t", "p", {}, np.zeros(6), np.ones(2))], fitting.FitConfig.load(bad))
     bad.write_text('[fit]\nmax_iteration = 3\n')
     with pytest.raises(fitting.FitError, match="unknown key"):
+        fitting.FitConfig.load(bad)
+    bad.write_text('[fit]\noptimizer = "newton"\n')
+    with pytest.raises(fitting.FitError, match="bad.toml: .fit. optimizer must be one of"):
         fitting.FitConfig.load(bad)
 
 
