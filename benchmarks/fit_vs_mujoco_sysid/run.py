@@ -180,7 +180,7 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
     u0 = fit.to_unconstrained(np.array([p.initial for p in specs]), lo, hi)
     n = u0.size
     if mode == "auto":
-        mode = "loop" if jax.default_backend() == "cpu" else "vmap"
+        mode = fit.resolve_jacobian_mode("auto")          # as coexos-id fit: fd on a CPU, vmap otherwise
     ua = jnp.asarray(u0, fdt)
     if mode == "vmap":
         # One program each over all trials (and the n JVP columns): for accelerators.
@@ -393,7 +393,7 @@ def parse_args(argv=None):
                     help="coexos-id Jacobians: vmap = vmap over trials and jacfwd columns (GPU); "
                          "vmap-trials = vmap over trials, one JVP per column; loop = per trial and column "
                          "(CPU); fd = central differences from the compiled residual (no JVP); "
-                         "auto: loop on a CPU, vmap otherwise")
+                         "auto: as coexos-id fit (fd on a CPU, vmap otherwise)")
     prec = ap.add_mutually_exclusive_group()
     prec.add_argument("--x64", dest="x64", action="store_true", default=None, help="float64 MJX (CPU default)")
     prec.add_argument("--no-x64", dest="x64", action="store_false", help="float32 MJX (accelerator default)")
