@@ -224,7 +224,7 @@ def resolve_jacobian_mode(mode: str) -> str:
 
     On a CPU central differences are both cheaper (a rollout costs about a quarter of a JVP, and
     nothing but the residual compiles) and better for the step: on the recovery problem of
-    ``tests/test_fit.py`` they reached the truth's cost in 11 iterations, where exact JVPs stalled
+    ``tests/test_fit.py`` they reached the truth's cost in 9 iterations, where exact JVPs stalled
     above it after 14 (fit/README.md, "Jacobians").
     """
     if mode == "auto":

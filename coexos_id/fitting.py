@@ -80,6 +80,7 @@ class FitConfig:
     fd_step: float = 1e-2                # central-difference step where the exact Jacobian explodes (0: never)
     jacobian_blowup: float = 1e3         # ... i.e. a column grows past this factor of its start value
     intervals: str = "hac"               # "hac": Newey-West sandwich; "gauss-newton": s^2 (J^T J)^-1
+    reweight_channels: bool = False      # two-stage: refit with the noise levels the residuals show (fit/README.md)
     optimizer: str = "levenberg-marquardt"   # or a first-order optax optimiser (OPTAX_OPTIMIZERS) on J^T r
     learning_rate: float = 0.02          # optax optimisers: step size (unconstrained units for adam & co.)
 
@@ -299,6 +300,7 @@ class Problem:
     jacobians_fn: object
     jacobian_mode: str            # as resolved (fit.resolve_jacobian_mode)
     fd_step: float
+    sim: Simulator
 
     def evaluate(self, u, jacobian: str | None = None):
         """``(r, J, r_by_trial)``; ``jacobian``: None, ``"recipe"`` (the recipe's mode) or ``"fd"``."""
@@ -326,8 +328,12 @@ class Problem:
 
 def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = None,
                   prior: P.Params | None = None, prior_std: dict[str, float] | None = None,
-                  participant_only: bool = False, sim: Simulator | None = None) -> Problem:
-    """Everything :func:`run_fit` iterates on (arguments as there), from the trials and the recipe."""
+                  participant_only: bool = False, sim: Simulator | None = None,
+                  u_start: np.ndarray | None = None) -> Problem:
+    """Everything :func:`run_fit` iterates on (arguments as there), from the trials and the recipe.
+
+    ``u_start``: start from these unconstrained values instead of the base's (a continued fit).
+    """
     if not trials:
         raise FitError("no trials to fit")
     base = prior if prior is not None else (base or P.default_params())
@@ -340,6 +346,12 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | No
         raise FitError(f"trial ids must be unique, got {ids}")
     layout = F.FitLayout(device_names, part_names, participants, trial_names, tuple(ids),
                          tuple(t.participant for t in trials))
+    if cfg.x64 != bool(jax.config.jax_enable_x64):
+        # The precision is a process setting; `coexos-id fit` sets it from the recipe before anything runs.
+        log.warning("the fit recipe asks for %s but JAX runs in %s: call coexos_id.jaxsetup.configure(x64=%s) "
+                    "before the first JAX computation (the command line does)",
+                    "float64" if cfg.x64 else "float32", "float64" if jax.config.jax_enable_x64 else "float32",
+                    cfg.x64)
     sim = sim or Simulator("right", "male", cfg.substeps, timestep=cfg.timestep_s)
     if sim.dt > COARSEST_RESOLVED_STEP_S * (1 + 1e-9):
         log.warning("fit time step %.2g ms: above %.0f ms the sliders' stick-slip is not resolved (exact "
@@ -392,14 +404,15 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | No
     if np.isfinite(mean).any():
         pri = F.Prior(mean, std)
     return Problem(layout, list(trials), batch, device_names, part_names, participants, first,
-                   F.to_unconstrained(x0, lo, hi), lo, hi, pri, residuals_fn, jacobians_fn, mode, cfg.fd_step)
+                   F.to_unconstrained(x0, lo, hi) if u_start is None else np.asarray(u_start, float),
+                   lo, hi, pri, residuals_fn, jacobians_fn, mode, cfg.fd_step, sim)
 
 
 def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = None,
             prior: P.Params | None = None, prior_std: dict[str, float] | None = None,
             participant_only: bool = False,
             checkpoint: Path | None = None, resume: bool = False, progress: bool | None = None,
-            sim: Simulator | None = None) -> FitResult:
+            sim: Simulator | None = None, u_start: np.ndarray | None = None) -> FitResult:
     """Fit the cohort's device parameters and every participant's parameters to the trials.
 
     ``prior``: a previous (cohort) fit; with ``participant_only`` the device
@@ -410,7 +423,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     t_start = time.perf_counter()
     base = prior if prior is not None else (base or P.default_params())
     pb = build_problem(trials, cfg, base=base, prior=prior, prior_std=prior_std,
-                       participant_only=participant_only, sim=sim)
+                       participant_only=participant_only, sim=sim, u_start=u_start)
     layout, batch, lo, hi = pb.layout, pb.batch, pb.lo, pb.hi
     device_names, part_names, participants, first = pb.device_names, pb.part_names, pb.participants, pb.first
     u = pb.u0
@@ -506,6 +519,28 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
             break
     bar(None, cost, lam)
 
+    if cfg.reweight_channels:
+        # Two-stage (feasible) weighted least squares: the recipe's noise levels are a guess; where the
+        # residuals at the optimum say otherwise (model error counts as noise here), refit with the
+        # levels they show, so that each group of channels weighs what it is worth and the intervals
+        # carry the misfit.
+        s_d, s_t = _noise_scale(r_t, batch)
+        if max(abs(math.log(s_d)), abs(math.log(s_t))) > math.log(1.05):
+            cfg2 = dataclasses.replace(cfg, reweight_channels=False,
+                                       displacement_noise_m=cfg.displacement_noise_m * max(s_d, 1.0),
+                                       torque_noise_nm=cfg.torque_noise_nm * max(s_t, 1.0))
+            if (cfg2.displacement_noise_m, cfg2.torque_noise_nm) != (cfg.displacement_noise_m, cfg.torque_noise_nm):
+                log.info("reweighting: residuals at %.3g x (d) and %.3g x (T) the recipe's noise; continuing "
+                         "with noise %.3g m and %.3g N*m", s_d, s_t, cfg2.displacement_noise_m, cfg2.torque_noise_nm)
+                res = run_fit(trials, cfg2, base=base, prior=prior, prior_std=prior_std,
+                              participant_only=participant_only, progress=progress, sim=pb.sim, u_start=u)
+                res.uncertainty.update(first_stage_cost_history=history, first_stage_iterations=it + 1 - it0,
+                                       reweighted_noise={"displacement_m": cfg2.displacement_noise_m,
+                                                         "torque_nm": cfg2.torque_noise_nm})
+                res.iterations += it + 1 - it0
+                res.wall_time_s = time.perf_counter() - t_start
+                return res
+
     x = np.asarray(F.to_physical(u, lo, hi))
     if guard and (n_fd > 0 or not sane(J)):
         # The cost was rough somewhere on the way: the intervals use the slope at the scale of the
@@ -585,6 +620,14 @@ def _specs(names):
     for n in names:
         out.append(P.Spec(-F.OFFSET_BOUND_S, F.OFFSET_BOUND_S, 0.01) if n in F.OFFSET_NAMES else P.specs_of([n])[0])
     return out
+
+
+def _noise_scale(r_t: np.ndarray, batch: F.TrialData) -> tuple[float, float]:
+    """RMS of the weighted residuals of the displacement and of the torque channels (1 = as assumed)."""
+    n_t, m = batch.t_meas.shape
+    rd = r_t[:, : m * 3].reshape(n_t, m, 3)[np.asarray(batch.d_weight) > 0]
+    rt = r_t[:, m * 3:].reshape(n_t, m, 5)[np.asarray(batch.t_weight) > 0]
+    return float(np.sqrt(np.mean(rd ** 2))), float(np.sqrt(np.mean(rt ** 2)))
 
 
 def _residual_rms(r_t: np.ndarray, batch: F.TrialData, cfg: FitConfig) -> dict[str, float]:

@@ -5,7 +5,9 @@ the data is simulated with the same time step as the fit, with sensor noise adde
 """
 
 import dataclasses
+import logging
 import os
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -24,6 +26,7 @@ from coexos_id.sim import Simulator
 FITTED_DEVICE = ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n")
 FITTED_PARTICIPANT = ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m")
 NOISE_D, NOISE_T = 2e-4, 0.05
+BUNDLED = Path(__file__).resolve().parent.parent / "datasets" / "bundled" / "dataset"
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +66,8 @@ def recovery(fit_sim):
     trials = _trials(fit_sim, truth, ("I", "III"), seed=7)
     cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
-                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd")
+                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd",
+                            reweight_channels=True)
     result = fitting.run_fit(trials, cfg, progress=False, sim=fit_sim)
     return truth, result, cfg
 
@@ -82,7 +86,7 @@ def test_recovers_friction_and_shoulder(recovery):
     rel = _relative_errors(recovery)
     assert rel["sliders.P3.coulomb_n"] < 0.10                  # friction within 10 %
     assert rel["shoulder.l0_m"] < 0.02
-    assert recovery[1].converged          # measured: 11 iterations, relative cost decrease < 1e-6
+    assert recovery[1].converged          # measured: 9 iterations, then 3 after reweighting
 
 
 def test_fit_reaches_the_optimum(recovery, fit_sim):
@@ -92,12 +96,16 @@ def test_fit_reaches_the_optimum(recovery, fit_sim):
     stick-slip was under-resolved and the cost rough.  At 1 ms with exact JVPs it stalled above the
     truth (4,724 after 8 iterations at tolerance 1e-3, 4,399 after 14 at 1e-6, crawling along the
     P3-spring/tissue valley: singular values 100 / 25 / 4.5 / 0.026); with the fixture's central
-    differences it converges in 11 iterations to 4,357.6 against 4,359 at the truth (fit/README.md
-    "Jacobians").  The truth's own cost is above the noise floor (0.5 chi^2 of n residuals:
+    differences it converges in 9 iterations to 4,355.2 against 4,359 at the truth, and after
+    reweighting to 3,301.8 against 3,305.3 (fit/README.md "Jacobians").  The truth's own cost is above the noise floor (0.5 chi^2 of n residuals:
     n/2 +- sqrt(n/2)) by what the drive feed-forward cannot reproduce (fit/README.md); the end cost
     may be below the truth's by that much, no more.
     """
     truth, res, cfg = recovery
+    noise = res.uncertainty.get("reweighted_noise")      # the truth's cost at the weights the fit ended with
+    if noise:
+        cfg = dataclasses.replace(cfg, reweight_channels=False, displacement_noise_m=noise["displacement_m"],
+                                  torque_noise_nm=noise["torque_nm"])
     at_truth = fitting.build_problem(res.trials, cfg, base=truth, sim=fit_sim).cost()
     n = np.count_nonzero(res.residuals_by_trial)           # padding carries zero weight
     end = res.cost_history[-1]
@@ -110,19 +118,19 @@ def test_fit_reaches_the_optimum(recovery, fit_sim):
 
 def test_recovers_spring_and_tissue(recovery):
     """Issue 4: spring stiffness within 2 %; the tissue in series with it within 10 % (at 2 ms: 4.2 % / 10.7 %;
-    at 1 ms: 0.34 / 0.61 % with exact JVPs after 14 iterations, 0.003 / 0.10 % with central differences)."""
+    at 1 ms: 0.34 / 0.61 % with exact JVPs after 14 iterations, 0.015 / 0.128 % with central differences)."""
     rel = _relative_errors(recovery)
     assert rel["sliders.P3.stiffness_n_per_m"] < 0.02          # stiffness within 2 %
     assert rel["tissue.upper_arm.elastic_n_per_m"] < 0.10
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "known shortfall (issue 4), measured 2026-12-14 at 1 ms with central differences (11 iterations, "
-    "converged): the Newey-West intervals (0.11-0.69 % wide) cover the truth for 3 of 4 parameters; "
-    "errors +0.003 / +0.016 / -0.10 / -0.079 % (P3 stiffness, P3 Coulomb, tissue, l0), l0's interval "
-    "[-0.134 %, -0.024 %] misses it.  The truth's own cost is 1.3x the noise floor (3,360): what the "
-    "drive feed-forward does not reproduce, mostly in T2, a model error that the intervals do not "
-    "include; see fit/README.md 'Uncertainty'."))
+    "known shortfall (issue 4), measured 2026-12-15 at 1 ms with central differences and reweighting "
+    "(9 + 3 iterations, converged): the Newey-West intervals (0.11-0.76 % wide) cover the truth for 3 of "
+    "4 parameters; errors +0.015 / +0.003 / -0.128 / -0.077 % (P3 stiffness, P3 Coulomb, tissue, l0), "
+    "l0's interval [-0.131 %, -0.024 %] misses it.  The truth's own cost was 1.3x the noise floor "
+    "before reweighting: what the drive feed-forward does not reproduce, mostly in T2, a model error "
+    "that biases the estimates; see fit/README.md 'Uncertainty' and 'Jacobians'."))
 def test_confidence_intervals_cover_the_truth(recovery):
     """95 % intervals contain the truth for >= 80 % of the parameters, and are not uselessly wide."""
     truth, res, _ = recovery
@@ -245,6 +253,17 @@ def test_fit_with_an_optax_optimiser(fit_sim, tmp_path):
     assert doc["diagnostics"]["config"]["optimizer"] == "adam"
 
 
+def test_a_precision_other_than_the_recipes_is_named(fit_sim, caplog):
+    """The recipe's ``x64`` is a process setting: a fit run from Python without it set says so."""
+    from coexos_id import datasets
+    trials = fitting.raw_trials_from_dataset(datasets.load(BUNDLED))[:1]
+    with caplog.at_level(logging.WARNING, logger="coexos_id.fit"):
+        pb = fitting.build_problem(trials, fitting.FitConfig(x64=False, fit_offsets=False), sim=fit_sim)
+    assert "asks for float32 but JAX runs in float64" in caplog.text
+    assert "jaxsetup.configure(x64=False)" in caplog.text
+    assert pb.u0.dtype == np.float64
+
+
 def test_bad_recipes_are_refused(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[fit]\ndevice = ["sliders.P9.*"]\n')
@@ -337,7 +356,8 @@ def test_recovery_and_coverage_over_repeated_seeds(fit_sim):
     """Issue 4's criteria over fresh truths and noise: springs 2 %, friction 10 %, CIs cover >= 90 %."""
     cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
-                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd")
+                            torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd",
+                            reweight_channels=True)
     covered, rel = [], []
     for truth_seed, noise_seed in ((101, 11), (202, 22), (303, 33)):
         truth = _truth(truth_seed)
