@@ -351,9 +351,12 @@ def test_feedforward_reference_inverts_the_drive_loop():
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("COEXOS_SLOW_TESTS") != "1",
-                    reason="3x the recovery fixture's fit (~30 min here); set COEXOS_SLOW_TESTS=1 to run")
+                    reason="3x the recovery fixture's fit (~16-19 min here); set COEXOS_SLOW_TESTS=1 to run")
 def test_recovery_and_coverage_over_repeated_seeds(fit_sim):
-    """Issue 4's criteria over fresh truths and noise: springs 2 %, friction 10 %, CIs cover >= 90 %."""
+    """Issue 4's criteria over fresh truths and noise: springs 2 %, friction 10 %, CIs cover >= 90 %.
+
+    Measured 2026-12-15 (central differences, reweight_channels): 12 of 12 intervals cover, errors
+    <= 0.68 %; without reweighting 10 of 12 (fit/README.md "Jacobians")."""
     cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
                             torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd",
