@@ -15,18 +15,22 @@ import numpy as np
 HYSTERESIS_THRESHOLDS_M = (0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3, 16e-3)
 
 
-def smooth_friction(v, coulomb, stribeck, v_eps, v_stribeck, xp=np):
-    """Smoothed Coulomb + Stribeck friction [N or N*m] and its implicit slope. (n,) -> (n,), (n,)
+def smooth_friction_force(v, coulomb, stribeck, v_eps, v_stribeck, xp=np):
+    """Smoothed Coulomb + Stribeck friction [N or N*m]: ``-(coulomb + stribeck exp(-(v/v_s)^2)) tanh(v/v_eps)``."""
+    return -(coulomb + stribeck * xp.exp(-((v / v_stribeck) ** 2))) * xp.tanh(v / v_eps)
 
-    ``f = -(coulomb + stribeck exp(-(v/v_s)^2)) tanh(v/v_eps)``; the slope returned
-    is ``max(0, -df/dv)``, the part that is safe to integrate implicitly.
+
+def smooth_friction(v, coulomb, stribeck, v_eps, v_stribeck, xp=np):
+    """:func:`smooth_friction_force` and its implicit slope. (n,) -> (n,), (n,)
+
+    The slope returned is ``max(0, -df/dv)``, the part that is safe to integrate implicitly.
     """
     decay = xp.exp(-((v / v_stribeck) ** 2))
     mag = coulomb + stribeck * decay
     th = xp.tanh(v / v_eps)
     dmag = stribeck * decay * (-2.0 * v / v_stribeck**2)
     slope = mag * (1.0 - th**2) / v_eps + dmag * th
-    return -mag * th, xp.maximum(slope, 0.0)
+    return smooth_friction_force(v, coulomb, stribeck, v_eps, v_stribeck, xp), xp.maximum(slope, 0.0)
 
 
 def play_update(slip, du, thresholds, smoothing, eps, xp=np):

@@ -45,7 +45,7 @@ def test_tissue_wrench_and_friction_in_numpy_equal_jax(default_params, sim_confi
     v = rng.normal(0, 0.05, 5)
     dr = default_params.device.drives
     f, _ = physics.smooth_friction(jnp.asarray(v), dr.coulomb_nm, dr.stribeck_nm, 0.05, 0.01)
-    np.testing.assert_allclose(forcelaws.smooth_friction(v, np.asarray(dr.coulomb_nm), np.asarray(dr.stribeck_nm), 0.05, 0.01)[0],
+    np.testing.assert_allclose(forcelaws.smooth_friction_force(v, np.asarray(dr.coulomb_nm), np.asarray(dr.stribeck_nm), 0.05, 0.01),
                                np.asarray(f), atol=1e-13)
 
 

@@ -41,7 +41,7 @@ import numpy as np
 import pinocchio as pin
 
 from coexos_id import names
-from coexos_id.forcelaws import HYSTERESIS_THRESHOLDS_M, smooth_friction, tissue_wrench
+from coexos_id.forcelaws import HYSTERESIS_THRESHOLDS_M, smooth_friction_force, tissue_wrench
 
 GH_TABLE_STEP_DEG = 0.05
 
@@ -415,7 +415,7 @@ class Compensator:
     def friction(self, w) -> np.ndarray:
         """Drive friction to overcome at velocity ``w`` [rad/s] (minus the friction force). (5,)"""
         w = np.asarray(w, float)
-        return -smooth_friction(w, self.coulomb, self.stribeck, self.w_eps, self.w_stribeck)[0] + self.viscous * w
+        return -smooth_friction_force(w, self.coulomb, self.stribeck, self.w_eps, self.w_stribeck) + self.viscous * w
 
     def support(self, est: Estimate, ev: "_Eval") -> np.ndarray:
         """Cuff wrenches on the arm (2, 6) that carry the arm's weight: the linear elastic response of
