@@ -329,10 +329,12 @@ class Problem:
 def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = None,
                   prior: P.Params | None = None, prior_std: dict[str, float] | None = None,
                   participant_only: bool = False, sim: Simulator | None = None,
-                  u_start: np.ndarray | None = None) -> Problem:
+                  u_start: np.ndarray | None = None, reuse: Problem | None = None) -> Problem:
     """Everything :func:`run_fit` iterates on (arguments as there), from the trials and the recipe.
 
     ``u_start``: start from these unconstrained values instead of the base's (a continued fit).
+    ``reuse``: a problem of the same trials and unknowns whose compiled functions and simulator
+    serve here too (the weights are data, so a reweighted problem needs no new compile).
     """
     if not trials:
         raise FitError("no trials to fit")
@@ -352,7 +354,8 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | No
                     "before the first JAX computation (the command line does)",
                     "float64" if cfg.x64 else "float32", "float64" if jax.config.jax_enable_x64 else "float32",
                     cfg.x64)
-    sim = sim or Simulator("right", "male", cfg.substeps, timestep=cfg.timestep_s)
+    sim = reuse.sim if reuse is not None else (sim or Simulator("right", "male", cfg.substeps,
+                                                                timestep=cfg.timestep_s))
     if sim.dt > COARSEST_RESOLVED_STEP_S * (1 + 1e-9):
         log.warning("fit time step %.2g ms: above %.0f ms the sliders' stick-slip is not resolved (exact "
                     "Jacobians explode, the cost is rough, d3 is off by ~1 mm; fit/README.md 'Time step')",
@@ -368,7 +371,10 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | No
     if cfg.jacobian == "fd" and cfg.fd_step <= 0:
         raise FitError("jacobian = 'fd' needs fd_step > 0 (the central-difference step, unconstrained units)")
     mode = F.resolve_jacobian_mode(cfg.jacobian)
-    residuals_fn, jacobians_fn = F.make_batch_functions(sim, layout, sim_cfg, mode, cfg.fd_step)
+    if reuse is not None and reuse.layout == layout and reuse.jacobian_mode == mode:
+        residuals_fn, jacobians_fn = reuse.residuals_fn, reuse.jacobians_fn
+    else:
+        residuals_fn, jacobians_fn = F.make_batch_functions(sim, layout, sim_cfg, mode, cfg.fd_step)
 
     # Start values: the base (or prior) parameters, each participant's measured set-up, and the
     # importer's delay estimates for the offsets.
@@ -412,7 +418,8 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
             prior: P.Params | None = None, prior_std: dict[str, float] | None = None,
             participant_only: bool = False,
             checkpoint: Path | None = None, resume: bool = False, progress: bool | None = None,
-            sim: Simulator | None = None, u_start: np.ndarray | None = None) -> FitResult:
+            sim: Simulator | None = None, u_start: np.ndarray | None = None,
+            _reuse: Problem | None = None) -> FitResult:
     """Fit the cohort's device parameters and every participant's parameters to the trials.
 
     ``prior``: a previous (cohort) fit; with ``participant_only`` the device
@@ -423,7 +430,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     t_start = time.perf_counter()
     base = prior if prior is not None else (base or P.default_params())
     pb = build_problem(trials, cfg, base=base, prior=prior, prior_std=prior_std,
-                       participant_only=participant_only, sim=sim, u_start=u_start)
+                       participant_only=participant_only, sim=sim, u_start=u_start, reuse=_reuse)
     layout, batch, lo, hi = pb.layout, pb.batch, pb.lo, pb.hi
     device_names, part_names, participants, first = pb.device_names, pb.part_names, pb.participants, pb.first
     u = pb.u0
@@ -533,7 +540,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
                 log.info("reweighting: residuals at %.3g x (d) and %.3g x (T) the recipe's noise; continuing "
                          "with noise %.3g m and %.3g N*m", s_d, s_t, cfg2.displacement_noise_m, cfg2.torque_noise_nm)
                 res = run_fit(trials, cfg2, base=base, prior=prior, prior_std=prior_std,
-                              participant_only=participant_only, progress=progress, sim=pb.sim, u_start=u)
+                              participant_only=participant_only, progress=progress, u_start=u, _reuse=pb)
                 res.uncertainty.update(first_stage_cost_history=history, first_stage_iterations=it + 1 - it0,
                                        reweighted_noise={"displacement_m": cfg2.displacement_noise_m,
                                                          "torque_nm": cfg2.torque_noise_nm})
