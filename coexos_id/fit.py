@@ -188,30 +188,56 @@ def drive_reference(trial: TrialData, p: P.Params):
             trial.qd_ref + jnp.einsum("kj,ktj->tj", coef, trial.ff_ed))
 
 
+@dataclasses.dataclass(frozen=True)
+class TrialPrelude:
+    """What every trial residual does around its rollout: unknowns -> parameters, trajectory -> residuals."""
+    model_names: tuple[str, ...]
+    model_pos: np.ndarray        # where the model parameters sit in a trial's unknowns
+    off_pos: dict                # offset name -> position in a trial's unknowns
+    lo: np.ndarray
+    hi: np.ndarray
+    slider_q: np.ndarray         # qpos of the sliders d1-d3
+
+    def physical(self, u, trial: TrialData):
+        """Unconstrained unknowns of a trial -> (physical values, the trial's Params)."""
+        x = to_physical(u, self.lo, self.hi)
+        return x, P.with_values(trial.base, self.model_names, x[self.model_pos])
+
+    def offsets(self, x):
+        """(draw-wire delay, torque delay) [s] of a trial's physical values (0 where not fitted)."""
+        return tuple(x[self.off_pos[n]] if n in self.off_pos else 0.0 for n in OFFSET_NAMES)
+
+    def measurement_residual(self, x, trial: TrialData, time_s, qpos, torque_nm):
+        """Simulated minus measured d1-d3 and T1-T5 at the measured (delayed) times, weighted: (M*8,)."""
+        tau_d, tau_t = self.offsets(x)
+        d_sim = _interp(trial.t_meas - tau_d, time_s, qpos[:, self.slider_q])
+        t_sim = _interp(trial.t_meas - tau_t, time_s, torque_nm)
+        r_d = (d_sim - trial.d_meas) * trial.d_weight
+        r_t = (t_sim - trial.t2_meas) * trial.t_weight
+        return jnp.concatenate([r_d.ravel(), r_t.ravel()])
+
+
+def trial_prelude(sim: Simulator, layout: FitLayout) -> TrialPrelude:
+    names = layout.trial_names()
+    lo, hi = bounds(names)
+    return TrialPrelude(tuple(n for n in names if n not in OFFSET_NAMES),
+                        np.array([i for i, n in enumerate(names) if n not in OFFSET_NAMES], dtype=int),
+                        {n: names.index(n) for n in OFFSET_NAMES if n in names}, lo, hi,
+                        np.array(sim.idx.slider_qpos[:3]))
+
+
 def make_trial_residual(sim: Simulator, layout: FitLayout, cfg: SimConfig):
     """``residual(u_trial, trial) -> (M*8,)`` for one trial; pure, jit/vmap/jacfwd-able.
 
     Parameters that are not fitted come from ``trial.base``.
     """
-    names = layout.trial_names()
-    model_names = [n for n in names if n not in OFFSET_NAMES]
-    model_pos = np.array([i for i, n in enumerate(names) if n not in OFFSET_NAMES], dtype=int)
-    off_pos = {n: names.index(n) for n in OFFSET_NAMES if n in names}
-    lo, hi = bounds(names)
-    slider_q = np.array(sim.idx.slider_qpos[:3])
+    pre = trial_prelude(sim, layout)
 
     def residual(u, trial: TrialData):
-        x = to_physical(u, lo, hi)
-        p = P.with_values(trial.base, model_names, x[model_pos])
+        x, p = pre.physical(u, trial)
         q_ref, qd_ref = drive_reference(trial, p)
         traj = sim.rollout(p, trial.cond, q_ref, qd_ref, cfg)
-        tau_d = x[off_pos["offset.draw_wire_s"]] if "offset.draw_wire_s" in off_pos else 0.0
-        tau_t = x[off_pos["offset.torque_s"]] if "offset.torque_s" in off_pos else 0.0
-        d_sim = _interp(trial.t_meas - tau_d, traj.time_s, traj.qpos[:, slider_q])
-        t_sim = _interp(trial.t_meas - tau_t, traj.time_s, traj.torque_sensor_nm)
-        r_d = (d_sim - trial.d_meas) * trial.d_weight
-        r_t = (t_sim - trial.t2_meas) * trial.t_weight
-        return jnp.concatenate([r_d.ravel(), r_t.ravel()])
+        return pre.measurement_residual(x, trial, traj.time_s, traj.qpos, traj.torque_sensor_nm)
 
     return residual
 
@@ -239,23 +265,23 @@ def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode
     """Jitted ``residuals(U, trials) -> (n_trials, R)`` and ``jacobians(U, trials) -> (n_trials, R, k)``.
 
     ``U`` is (n_trials, k): each trial's slice of ``u`` (see ``FitLayout.trial_columns``).
-    ``mode``: ``"vmap"`` batches the k JVPs (``jax.jacfwd``; best on a GPU), ``"loop"``
-    calls one compiled JVP k times (on a CPU XLA compiles the vmapped JVP of a long
-    rollout very slowly, while a single JVP compiles in about a minute).  Both are exact.
-    ``"auto"``: see :func:`resolve_jacobian_mode`.  ``"fd"``:
-    central differences of step ``fd_step`` (unconstrained units) per trial and column,
-    with the compiled residual alone -- 2k rollouts per trial, no JVP to compile; on a CPU
-    a rollout costs about a quarter of a JVP, so this is the cheaper mode there, at a
-    truncation error of order ``fd_step**2`` (smooth costs only: fit/README.md, "Time step").
+    ``mode``: ``"fd"`` (the CPU default, ``"auto"``: :func:`resolve_jacobian_mode`): central
+    differences of step ``fd_step`` (unconstrained units), all 2k perturbed parameter sets of all
+    trials as the lanes of one batched program (:func:`lane_program`), at a truncation error of
+    order ``fd_step**2`` (smooth costs only: fit/README.md, "Time step").  ``"vmap"`` batches
+    the k exact JVPs (``jax.jacfwd``; for accelerators), ``"loop"`` calls one compiled JVP per
+    trial and column (on a CPU XLA compiles the vmapped JVP of a long rollout very slowly, while
+    a single JVP compiles in about a minute).
     """
     res = make_trial_residual(sim, layout, cfg)
     mode = resolve_jacobian_mode(mode)
-    if mode == "vmap" or (mode == "fd" and jax.default_backend() != "cpu"):
-        batched = jax.jit(jax.vmap(res))
-        if mode == "fd":
-            return batched, lambda U, trials: central_differences(batched, U, trials, fd_step)
-        return batched, jax.jit(jax.vmap(jax.jacfwd(res)))
-    # On a CPU, vmapping a long rollout is slower than a loop and compiles for minutes:
+    if mode == "fd":
+        lanes = lane_program(res)
+        return (lambda U, trials: lanes(np.asarray(U)[None], trials)[0],
+                lambda U, trials: central_differences_batched(lanes, U, trials, fd_step))
+    if mode == "vmap":
+        return jax.jit(jax.vmap(res)), jax.jit(jax.vmap(jax.jacfwd(res)))
+    # On a CPU, vmapping a long rollout's JVP is slower than a loop and compiles for minutes:
     # one compiled residual and one compiled JVP, called per trial (and per column).
     one = jax.jit(res)
     column = jax.jit(lambda u, v, trial: jax.jvp(lambda w: res(w, trial), (u,), (v,))[1])
@@ -265,13 +291,45 @@ def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode
         return np.stack([np.asarray(one(U[i], pick(trials, i))) for i in range(U.shape[0])])
 
     def jacobians(U, trials):
-        if mode == "fd":
-            return central_differences(residuals, U, trials, fd_step)
         eye = np.eye(U.shape[1])
         return np.stack([np.stack([np.asarray(column(U[i], eye[j], pick(trials, i))) for j in range(U.shape[1])],
                                   axis=-1) for i in range(U.shape[0])])
 
     return residuals, jacobians
+
+
+def lane_program(res):
+    """``lanes(U (L, n_trials, k), trials) -> (L, n_trials, R)``: ``res`` on L parameter sets of every trial.
+
+    Two nested vmaps -- trials inside, parameter sets ("lanes") outside -- in one jitted program.
+    On this CPU the shape matters (measured, mechanism not traced; fit/README.md, "Jacobians"):
+    8 lanes x 2 trials of Experiments I and III ran 14x faster per rollout than one trial alone
+    (MJX on a CPU is dispatch-bound at batch 1), but with a batch axis of size 1, or one flat vmap,
+    the same program ran 30-60x *slower* than the loop.  So both axes are padded to at least 2
+    (the copies' results are dropped).  One compile per shape.
+    """
+    f = jax.jit(jax.vmap(jax.vmap(res), in_axes=(0, None)))
+
+    def lanes(U, trials):
+        U = np.asarray(U)
+        n_l, n_t = U.shape[:2]
+        if n_t < 2:
+            U = np.concatenate([U, U[:, -1:]], axis=1)
+            trials = jax.tree.map(lambda a: np.concatenate([a, a[-1:]]), trials)
+        if n_l < 2:
+            U = np.concatenate([U, U[-1:]])
+        return np.asarray(f(U, trials))[:n_l, :n_t]
+
+    return lanes
+
+
+def central_differences_batched(lanes, U, trials, step: float) -> np.ndarray:
+    """:func:`central_differences` with all 2k evaluations as lanes of one call of :func:`lane_program`."""
+    U = np.asarray(U, float)
+    k = U.shape[1]
+    E = np.concatenate([np.eye(k), -np.eye(k)]) * step
+    R = np.asarray(lanes(U[None] + E[:, None, :], trials))
+    return np.stack([(R[j] - R[k + j]) / (2 * step) for j in range(k)], axis=-1)
 
 
 def central_differences(residuals, U, trials, step: float) -> np.ndarray:

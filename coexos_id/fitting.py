@@ -21,6 +21,7 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from coexos_id import fit as F
+from coexos_id import shooting
 from coexos_id import params as P
 from coexos_id.physics import Condition, SimConfig, default_sim_config
 from coexos_id.sim import Simulator
@@ -72,8 +73,9 @@ class FitConfig:
     torque_noise_nm: float = 0.3         # sigma of T1-T5
     prior_relative_std: float = 0.0      # > 0: weak prior around the start values (MAP), relative width
     jacobian: str = "auto"               # "vmap" (exact, all JVP columns at once), "loop" (exact, one compiled
-                                         # JVP per column), "fd" (central differences of step fd_step, per
-                                         # trial: no JVP), "auto" (fd on a CPU, vmap on a GPU)
+                                         # JVP per column), "fd" (central differences of step fd_step, all
+                                         # columns and trials in one batched call: no JVP), "auto" (fd on a
+                                         # CPU, vmap on a GPU)
     max_trial_s: float = 60.0
     drive_feedforward: bool = True       # drives follow the measured angles (tracking-error feed-forward)
     max_step: float = 0.5                # largest LM step per unknown, unconstrained units (0: none)
@@ -83,6 +85,9 @@ class FitConfig:
     reweight_channels: bool = False      # two-stage: refit with the noise levels the residuals show (fit/README.md)
     optimizer: str = "levenberg-marquardt"   # or a first-order optax optimiser (OPTAX_OPTIMIZERS) on J^T r
     learning_rate: float = 0.02          # optax optimisers: step size (unconstrained units for adam & co.)
+    shooting_segments: int = 1           # > 1: first a multiple-shooting stage with this many segments per
+                                         # trial (coexos_id/shooting.py), then single shooting from its result
+    shooting_iterations: int = 8         # iterations of that stage at most
 
     @classmethod
     def load(cls, path: Path | str) -> "FitConfig":
@@ -113,6 +118,8 @@ class FitConfig:
                 raise FitError(f"{path}: [fit] intervals must be 'hac' or 'gauss-newton', got {v!r}")
             elif k == "optimizer" and v not in OPTIMIZERS:
                 raise FitError(f"{path}: [fit] optimizer must be one of {list(OPTIMIZERS)}, got {v!r}")
+            elif k in ("shooting_segments", "shooting_iterations") and isinstance(v, int) and v < 1:
+                raise FitError(f"{path}: [fit] {k} must be at least 1 (shooting_segments = 1: single shooting)")
             elif k == "jacobian" and v not in F.JACOBIAN_MODES:
                 raise FitError(f"{path}: [fit] jacobian must be one of {list(F.JACOBIAN_MODES)}, got {v!r}")
             elif "bool" in str(want) and not isinstance(v, bool):
@@ -446,6 +453,16 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
         u, lam, history, it0 = np.array(ck["u"]), ck["lambda"], ck["history"], ck["iteration"]
         log.info("resuming from iteration %d (cost %.6g)", it0, history[-1])
 
+    shooting_info = None
+    if cfg.shooting_segments > 1 and not history:
+        try:
+            u, shooting_info = shooting.solve(pb, u, cfg.shooting_segments, cfg.shooting_iterations, cfg.tolerance,
+                                              cfg.lambda0, cfg.max_step, cfg.fd_step)
+        except ValueError as e:
+            raise FitError(f"shooting_segments = {cfg.shooting_segments}: {e}; use fewer segments") from None
+        log.info("multiple shooting: %d iterations, cost %.6g -> %.6g; single shooting from here",
+                 shooting_info["iterations"], shooting_info["cost_history"][0], shooting_info["cost_history"][-1])
+
     r, J, r_t = evaluate(u, True)
     if not np.all(np.isfinite(r)):
         bad = [trials[i].trial_id for i in range(len(trials)) if not np.all(np.isfinite(r_t[i]))]
@@ -533,7 +550,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
         # carry the misfit.
         s_d, s_t = _noise_scale(r_t, batch)
         if max(abs(math.log(s_d)), abs(math.log(s_t))) > math.log(1.05):
-            cfg2 = dataclasses.replace(cfg, reweight_channels=False,
+            cfg2 = dataclasses.replace(cfg, reweight_channels=False, shooting_segments=1,
                                        displacement_noise_m=cfg.displacement_noise_m * max(s_d, 1.0),
                                        torque_noise_nm=cfg.torque_noise_nm * max(s_t, 1.0))
             if (cfg2.displacement_noise_m, cfg2.torque_noise_nm) != (cfg.displacement_noise_m, cfg.torque_noise_nm):
@@ -544,6 +561,8 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
                 res.uncertainty.update(first_stage_cost_history=history, first_stage_iterations=it + 1 - it0,
                                        reweighted_noise={"displacement_m": cfg2.displacement_noise_m,
                                                          "torque_nm": cfg2.torque_noise_nm})
+                if shooting_info is not None:
+                    res.uncertainty["multiple_shooting"] = shooting_info
                 res.iterations += it + 1 - it0
                 res.wall_time_s = time.perf_counter() - t_start
                 return res
@@ -557,6 +576,8 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     cov_gn, s2 = F.covariance(J, r, layout.size)
     uncertainty = {"method": cfg.intervals, "residual_variance": s2, "jacobian": pb.jacobian_mode,
                    "fd_jacobians": n_fd}
+    if shooting_info is not None:
+        uncertainty["multiple_shooting"] = shooting_info
     if cfg.intervals == "hac":
         cov, info = F.covariance_hac(J, r, len(trials), int(batch.t_meas.shape[1]))
         uncertainty.update(hac_bandwidth_samples=info["bandwidth"],

@@ -28,7 +28,7 @@ from mujoco import mjx
 
 from coexos_id import model as model_lib
 from coexos_id import names
-from coexos_id.params import Params
+from coexos_id.params import HYSTERESIS_THRESHOLDS_M, Params
 from coexos_id.physics import (Condition, Layout, SimConfig, Snapshot, StepForces, TissueState,
                                generalized_forces, initial_tissue_state, sensor_torque_nm)
 
@@ -186,6 +186,36 @@ class Simulator:
         ``q_ref``, ``qd_ref``: (T_steps, 5) at the simulation rate; T_steps is cut to a
         multiple of ``substeps``.  Returns one :class:`Trajectory` row per log sample.
         """
+        q_ref = jnp.asarray(q_ref)
+        dtype = self.mx.opt.timestep.dtype
+        z0 = self.pack_state(self.initial_qpos(q_ref[0].astype(dtype)), jnp.zeros(self.mj.nv, dtype),
+                             initial_tissue_state(dtype))
+        return self.rollout_from(p, cond, q_ref, qd_ref, cfg, z0)[0]
+
+    # The state a rollout carries, as one flat vector (multiple shooting starts segments from it):
+    # qpos (nq), qvel (nv), the tissue's Maxwell-slip deflections (2 x N) and last axial displacements (2).
+    @property
+    def state_size(self) -> int:
+        return self.mj.nq + self.mj.nv + 2 * len(HYSTERESIS_THRESHOLDS_M) + 2
+
+    def state_scale(self) -> np.ndarray:
+        """Typical size of each state entry (SI): 0.1 mm / mrad, 1 mm/s, 10 um of tissue slip."""
+        return np.concatenate([np.full(self.mj.nq, 1e-4), np.full(self.mj.nv, 1e-3),
+                               np.full(2 * len(HYSTERESIS_THRESHOLDS_M) + 2, 1e-5)])
+
+    def pack_state(self, qpos, qvel, tissue: TissueState) -> jax.Array:
+        return jnp.concatenate([qpos, qvel, tissue.slip_m.ravel(), tissue.axial_prev_m])
+
+    def unpack_state(self, z):
+        nq, nv, n = self.mj.nq, self.mj.nv, len(HYSTERESIS_THRESHOLDS_M)
+        return z[:nq], z[nq:nq + nv], TissueState(z[nq + nv:nq + nv + 2 * n].reshape(2, n), z[nq + nv + 2 * n:])
+
+    def rollout_from(self, p: Params, cond: Condition, q_ref, qd_ref, cfg: SimConfig, z0):
+        """:meth:`rollout` from the packed state ``z0`` (:meth:`pack_state`); returns ``(Trajectory, z_end)``.
+
+        ``z_end`` is the state after the last simulated step, where the next segment of a
+        multiple-shooting fit starts.  Trajectory times count from this call's start.
+        """
         q_ref, qd_ref = jnp.asarray(q_ref), jnp.asarray(qd_ref)
         dtype = self.mx.opt.timestep.dtype
         n_log = q_ref.shape[0] // self.substeps
@@ -193,8 +223,8 @@ class Simulator:
         q_ref = q_ref[: n_log * self.substeps].reshape(shape).astype(dtype)
         qd_ref = qd_ref[: n_log * self.substeps].reshape(shape).astype(dtype)
         mx = model_lib.apply(self.mx, self.mj, p, self.sex)
-        d0 = mjx.make_data(mx).replace(qpos=self.initial_qpos(q_ref[0, 0]))
-        state0 = initial_tissue_state(dtype)
+        qpos0, qvel0, state0 = self.unpack_state(jnp.asarray(z0, dtype))
+        d0 = mjx.make_data(mx).replace(qpos=qpos0, qvel=qvel0)
 
         def interval(carry, refs):
             d, state = carry
@@ -211,9 +241,9 @@ class Simulator:
             return (d, state), row
 
         interval = jax.checkpoint(interval)
-        _, (qpos, qvel, qr0, torque, tissue) = jax.lax.scan(interval, (d0, state0), (q_ref, qd_ref))
+        (d_end, s_end), (qpos, qvel, qr0, torque, tissue) = jax.lax.scan(interval, (d0, state0), (q_ref, qd_ref))
         time = jnp.arange(n_log, dtype=dtype) * self.log_dt
-        return Trajectory(time, qpos, qvel, qr0, torque, tissue)
+        return Trajectory(time, qpos, qvel, qr0, torque, tissue), self.pack_state(d_end.qpos, d_end.qvel, s_end)
 
 
 def passive_displacements(sim: Simulator, traj: Trajectory) -> jax.Array:

@@ -36,6 +36,12 @@ def sim() -> Simulator:
 
 
 @pytest.fixture(scope="session")
+def fit_sim() -> Simulator:
+    """The fit's simulator: its default 1 ms step, 10 steps per sample (FitConfig)."""
+    return Simulator(substeps=10, timestep=0.001)
+
+
+@pytest.fixture(scope="session")
 def default_params():
     return params_lib.default_params()
 

@@ -17,7 +17,6 @@ from coexos_id import experiments, fitting, protocol
 from coexos_id import fit as F
 from coexos_id import params as P
 from coexos_id.physics import default_sim_config
-from coexos_id.sim import Simulator
 
 # Not drives.R2.coulomb_nm: the torque sensors sit on the output side of the gears, and the fit's
 # drives follow the measured angles, so a drive's friction changes neither the simulated motion nor
@@ -27,11 +26,6 @@ FITTED_DEVICE = ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n")
 FITTED_PARTICIPANT = ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m")
 NOISE_D, NOISE_T = 2e-4, 0.05
 BUNDLED = Path(__file__).resolve().parent.parent / "datasets" / "bundled" / "dataset"
-
-
-@pytest.fixture(scope="module")
-def fit_sim():
-    return Simulator(substeps=10, timestep=0.001)         # the fit's default step (FitConfig)
 
 
 def _truth(seed=20261213):

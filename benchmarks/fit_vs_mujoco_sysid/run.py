@@ -257,8 +257,26 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
             eye = h * np.eye(n)
             return r, np.stack([(residual_all(u + eye[i]) - residual_all(u - eye[i])) / (2 * h)
                                 for i in range(n)], axis=-1)
+    elif mode == "fd-batch":
+        # Central differences as ONE batched program: the 2n perturbed parameter sets x all trials are
+        # lanes of a vmap (on a CPU MJX is dispatch-bound at batch 1: batching is ~25x the throughput).
+        from coexos_id.fitting import FitConfig
+        h = FitConfig.fd_step
+        over_trials = jax.vmap(residual, in_axes=(None, None, 0, 0, 0, 0))
+        res_c = jax.jit(over_trials).lower(ua, mx, qpos0, ctrl, meas, w).compile()
+        lanes = jnp.asarray(np.concatenate([u0 + h * np.eye(n), u0 - h * np.eye(n)]), fdt)
+        fd_c = jax.jit(jax.vmap(over_trials, in_axes=(0, None, None, None, None, None))).lower(
+            lanes, mx, qpos0, ctrl, meas, w).compile()
+
+        def evaluate(u, with_jac):
+            r = np.asarray(res_c(jnp.asarray(u, fdt), mx, qpos0, ctrl, meas, w), float).reshape(-1)
+            if not with_jac:
+                return r, None
+            U = np.concatenate([u + h * np.eye(n), u - h * np.eye(n)])
+            R = np.asarray(fd_c(jnp.asarray(U, fdt), mx, qpos0, ctrl, meas, w), float).reshape(2 * n, -1)
+            return r, ((R[:n] - R[n:]) / (2 * h)).T
     else:
-        raise SystemExit(f"error: --jacobian must be auto, vmap, vmap-trials, loop or fd, got {mode!r}")
+        raise SystemExit(f"error: --jacobian must be auto, vmap, vmap-trials, loop, fd or fd-batch, got {mode!r}")
     t_compiled = time.perf_counter()
     print(f"  coexos-id: compiled in {t_compiled - t_start:.1f} s ({mode})", flush=True)
 
@@ -389,7 +407,7 @@ def parse_args(argv=None):
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="mujoco.sysid rollout threads (all cores)")
     ap.add_argument("--sysid-residual", choices=("batched", "per-trial"), default="batched",
                     help="batched: all trials in one mujoco.rollout call; per-trial: build_residual_fn")
-    ap.add_argument("--jacobian", choices=("auto", "vmap", "vmap-trials", "loop", "fd"), default="auto",
+    ap.add_argument("--jacobian", choices=("auto", "vmap", "vmap-trials", "loop", "fd", "fd-batch"), default="auto",
                     help="coexos-id Jacobians: vmap = vmap over trials and jacfwd columns (GPU); "
                          "vmap-trials = vmap over trials, one JVP per column; loop = per trial and column "
                          "(CPU); fd = central differences from the compiled residual (no JVP); "
