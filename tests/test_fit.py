@@ -120,9 +120,10 @@ def test_recovers_spring_and_tissue(recovery):
 
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall (issue 4), measured 2026-12-15 at 1 ms with central differences and reweighting "
-    "(9 + 3 iterations, converged): the Newey-West intervals (0.11-0.76 % wide) cover the truth for 3 of "
+    "(12 + 3 iterations with the batched central differences of session 5, 9 + 3 before, to the same "
+    "point): the Newey-West intervals (0.11-0.76 % wide) cover the truth for 3 of "
     "4 parameters; errors +0.015 / +0.003 / -0.128 / -0.077 % (P3 stiffness, P3 Coulomb, tissue, l0), "
-    "l0's interval [-0.131 %, -0.024 %] misses it.  The truth's own cost was 1.3x the noise floor "
+    "l0's interval [-0.13 %, -0.02 %] misses it.  The truth's own cost was 1.3x the noise floor "
     "before reweighting: what the drive feed-forward does not reproduce, mostly in T2, a model error "
     "that biases the estimates; see fit/README.md 'Uncertainty' and 'Jacobians'."))
 def test_confidence_intervals_cover_the_truth(recovery):

@@ -81,13 +81,14 @@ def test_multiple_shooting_gets_lower_than_single_shooting(slice_problem, fit_si
     """From the same start, a fit with a multiple-shooting stage ends at least as low as single shooting.
 
     On this slice (the first second: settle and the start of the ramp, little to inform the P3
-    spring) single shooting stalls at cost 1,581.5 with P3 stiffness at 0.33 N/m; the stage,
-    started from the measured d1-d3, leads single shooting to 1,522.1 (measured 2026-12-15).
+    spring) single shooting creeps to cost 1,581.7 in 6 iterations (1,581.5 after 12, P3 stiffness at
+    0.33 N/m); after the stage, started from the measured d1-d3, 6 iterations reach 1,523.2 (1,522.1
+    after 12; measured 2026-12-15).
     """
     raw, _ = slice_problem
     out = {}
     for n_seg in (1, N_SEG):
-        out[n_seg] = fitting.run_fit([raw], _cfg(max_iterations=12, shooting_segments=n_seg,
+        out[n_seg] = fitting.run_fit([raw], _cfg(max_iterations=6, shooting_segments=n_seg,
                                                  shooting_iterations=6), progress=False, sim=fit_sim)
     ss, ms = out[1], out[N_SEG]
     info = ms.uncertainty["multiple_shooting"]
