@@ -302,7 +302,8 @@ def lane_program(res):
     """``lanes(U (L, n_trials, k), trials) -> (L, n_trials, R)``: ``res`` on L parameter sets of every trial.
 
     Two nested vmaps -- trials inside, parameter sets ("lanes") outside -- in one jitted program.
-    On this CPU the shape matters (measured, mechanism not traced; fit/README.md, "Jacobians"):
+    On this CPU the shape matters (measured, mechanism not traced; fit/README.md, "Batched central
+    differences"):
     8 lanes x 2 trials of Experiments I and III ran 14x faster per rollout than one trial alone
     (MJX on a CPU is dispatch-bound at batch 1), but with a batch axis of size 1, or one flat vmap,
     the same program ran 30-60x *slower* than the loop.  So both axes are padded to at least 2
