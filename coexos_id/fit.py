@@ -310,18 +310,23 @@ def lane_program(res):
     (the copies' results are dropped).  One compile per shape.
     """
     f = jax.jit(jax.vmap(jax.vmap(res), in_axes=(0, None)))
+    return lambda U, trials: call_padded(f, (U,), trials)
 
-    def lanes(U, trials):
-        U = np.asarray(U)
-        n_l, n_t = U.shape[:2]
-        if n_t < 2:
-            U = np.concatenate([U, U[:, -1:]], axis=1)
-            trials = jax.tree.map(lambda a: np.concatenate([a, a[-1:]]), trials)
-        if n_l < 2:
-            U = np.concatenate([U, U[-1:]])
-        return np.asarray(f(U, trials))[:n_l, :n_t]
 
-    return lanes
+def call_padded(f, lane_args, trials):
+    """``f(*lane_args, trials)`` with the lane and trial axes padded to at least 2 (see :func:`lane_program`).
+
+    ``lane_args``: arrays (L, n_trials, ...); ``trials``: a pytree of (n_trials, ...) arrays.  Every
+    output is cut back to ``[:L, :n_trials]``.
+    """
+    lane_args = [np.asarray(a) for a in lane_args]
+    n_l, n_t = lane_args[0].shape[:2]
+    if n_t < 2:
+        lane_args = [np.concatenate([a, a[:, -1:]], axis=1) for a in lane_args]
+        trials = jax.tree.map(lambda a: np.concatenate([a, a[-1:]]), trials)
+    if n_l < 2:
+        lane_args = [np.concatenate([a, a[-1:]]) for a in lane_args]
+    return jax.tree.map(lambda y: np.asarray(y)[:n_l, :n_t], f(*lane_args, trials))
 
 
 def central_differences_batched(lanes, U, trials, step: float) -> np.ndarray:

@@ -171,18 +171,11 @@ def lift(pb, u0: np.ndarray, n_seg: int, fd_step: float) -> Lifted:
     def split(w):
         return w[:n_u], w[n_u:].reshape(n_t, n_seg - 1, nz)
 
-    # A batch axis of size 1 takes a slow path on a CPU (fit.lane_program): pad trials and lanes to 2.
-    batch_2 = jax.tree.map(lambda a: np.concatenate([a, a[-1:]]), batch) if n_t < 2 else batch
-
     def call(U, V):
         """U (L, n_t, k), V (L, n_t, S-1, nz) -> residual rows (L, n_t, R), defects (L, n_t, S-1, nz)."""
         Z = Z0[None] + scale * V
-        n_l = U.shape[0]
-        Up, Zp = (U, Z) if n_t >= 2 else (np.concatenate([U, U[:, -1:]], 1), np.concatenate([Z, Z[:, -1:]], 1))
-        if n_l < 2:
-            Up, Zp = np.concatenate([Up, Up[-1:]]), np.concatenate([Zp, Zp[-1:]])
-        R, Zend = lanes(Up, Zp, batch_2)
-        return np.asarray(R)[:n_l, :n_t], (np.asarray(Zend)[:n_l, :n_t] - Z) / d_scale
+        R, Zend = F.call_padded(lanes, (U, Z), batch)     # size-1 axes take a slow path on a CPU
+        return R, (Zend - Z) / d_scale
 
     def evaluate(w, jacobian: bool):
         u, V = split(w)
