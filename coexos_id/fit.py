@@ -456,8 +456,13 @@ def covariance_hac(J: np.ndarray, r: np.ndarray, n_trials: int, m: int, bandwidt
     with their nominal variance ``J_p^T J_p``.  With white residuals of the
     assumed noise level this equals :func:`covariance`; with smooth residuals
     (model error, unmodelled delays, resampling) it is wider by the factor the
-    autocorrelation calls for.  Returns ``(cov, info)``; ``info`` has the
-    bandwidth and the variance inflation against :func:`covariance` per parameter.
+    autocorrelation calls for.  It is never narrower than :func:`covariance`: a
+    sandwich below the model-based variance is the estimator's own sampling error
+    (large where a parameter's scores sit in a few samples), not information --
+    each standard deviation is floored at
+    Gauss-Newton's, the correlations are the sandwich's.  Returns ``(cov, info)``;
+    ``info`` has the bandwidth and the sandwich's standard-deviation inflation
+    against :func:`covariance` per parameter, before the floor.
     """
     n = J.shape[1]
     S = time_scores(J, r, n_trials, m)
@@ -478,6 +483,8 @@ def covariance_hac(J: np.ndarray, r: np.ndarray, n_trials: int, m: int, bandwidt
     cov = 0.5 * (cov + cov.T)
     gn, _ = covariance(J, r, n)
     infl = np.sqrt(np.diag(cov) / np.maximum(np.diag(gn), 1e-300))
+    floor = np.maximum(infl, 1.0) / np.maximum(infl, 1e-150)
+    cov = cov * np.outer(floor, floor)
     return cov, {"bandwidth": L, "sd_inflation": infl}
 
 

@@ -34,6 +34,11 @@ DEVICE_PREFIXES = ("sliders.", "drives.")
 # are not in the default recipe and fitting them draws a warning; identifying them needs motor
 # currents (fit/README.md, "Time step").
 DRIVE_PARAMETERS_BEHIND_SENSOR = ("coulomb_nm", "stribeck_nm", "viscous_nm_s_per_rad", "armature_kg_m2")
+# ... of which the gear friction is left out of the fit's simulation altogether: the feed-forward
+# would take it at the measured velocity and the simulated drive at the simulated one, and where a
+# joint reverses or starts the two signs differ for a sample -- a 2 N*m spike in T2 that was
+# nearly all of the model error at the truth (fit/README.md, "Drive friction").  Refused as unknowns.
+DRIVE_FRICTION_LEFT_OUT = ("coulomb_nm", "stribeck_nm")
 PARTICIPANT_PREFIXES = ("tissue.", "shoulder.")
 
 
@@ -78,6 +83,9 @@ class FitConfig:
                                          # CPU, vmap on a GPU)
     max_trial_s: float = 60.0
     drive_feedforward: bool = True       # drives follow the measured angles (tracking-error feed-forward)
+    start_transient_s: float = 0.02      # samples of each trial's first seconds carry no weight: the
+                                         # simulation starts at rest with the drive loop unloaded, a log
+                                         # need not (fit/README.md, "Drive friction")
     max_step: float = 0.5                # largest LM step per unknown, unconstrained units (0: none)
     fd_step: float = 1e-2                # central-difference step where the exact Jacobian explodes (0: never)
     jacobian_blowup: float = 1e3         # ... i.e. a column grows past this factor of its start value
@@ -203,12 +211,13 @@ def raw_trials_from_dataset(ds) -> list[RawTrial]:
 
 
 def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: P.Params,
-            feedforward: SimConfig | None = None) -> tuple[F.TrialData, int]:
+            feedforward: SimConfig | None = None, start_transient_s: float = 0.0) -> tuple[F.TrialData, int]:
     """Measured channels -> reference for the drives and weighted targets (NumPy, unpadded).
 
     ``feedforward``: the fit's simulation settings; with it the drives' reference
     carries the tracking-error feed-forward of ``fit.drive_feedforward_basis`` so
     that the simulated joints follow the measured angles instead of lagging them.
+    Samples before ``start_transient_s`` get zero weight.
     """
     c = raw.columns
     t = np.asarray(c["time_s"], float)
@@ -231,13 +240,29 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: P.Params,
     fixed = base if raw.base is None else P.Params(base.device, raw.base.participant)
     ff_e = ff_ed = None
     if feedforward is not None:
+        fixed = without_drive_friction(fixed)
         qdd = savgol_filter(q_raw, win, 3, deriv=2, delta=sim.dt, axis=0, mode="interp")
         tq_sim = np.stack([np.interp(t_sim, t, tq[:, j]) for j in range(5)], axis=1)
         ff_e, ff_ed = F.drive_feedforward_basis(q, qd, qdd, tq_sim, np.asarray(fixed.device.drives.armature_kg_m2),
                                                 feedforward, sim.dt)
+    weight = (t >= start_transient_s).astype(float)[:, None]
     return F.TrialData(Condition(np.asarray(raw.lock, float), np.asarray(raw.strapped, float)), q, qd, t,
-                       d, tq, np.ones_like(d), np.ones_like(tq), jax.tree.map(np.asarray, fixed),
+                       d, tq, np.ones_like(d) * weight, np.ones_like(tq) * weight, jax.tree.map(np.asarray, fixed),
                        ff_e, ff_ed), n_sim
+
+
+def without_drive_friction(p: P.Params) -> P.Params:
+    """``p`` with the drives' gear friction (``DRIVE_FRICTION_LEFT_OUT``) at zero: the fit's simulated drives.
+
+    The torque sensors read the drive torque after the gear friction, so the links move with what the
+    sensors measure whatever the friction is; the feed-forward reconstructs the PD torque from that
+    measurement.  Taking the friction out of both, rather than computing it once at the measured and
+    once at the simulated velocity, leaves nothing for the two to disagree on.
+    """
+    dr = p.device.drives
+    zeros = np.zeros_like(np.asarray(dr.coulomb_nm, float))
+    drives = dataclasses.replace(dr, coulomb_nm=zeros, stribeck_nm=zeros)
+    return dataclasses.replace(p, device=dataclasses.replace(p.device, drives=drives))
 
 
 def pad_batch(trials: list[F.TrialData], n_sims: list[int], cfg: FitConfig) -> F.TrialData:
@@ -368,12 +393,22 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | No
                     "Jacobians explode, the cost is rough, d3 is off by ~1 mm; fit/README.md 'Time step')",
                     sim.dt * 1e3, COARSEST_RESOLVED_STEP_S * 1e3)
     hidden = [n for n in device_names if n.startswith("drives.") and n.endswith(DRIVE_PARAMETERS_BEHIND_SENSOR)]
+    left_out = [n for n in hidden if n.endswith(DRIVE_FRICTION_LEFT_OUT)]
+    if left_out and cfg.drive_feedforward:
+        raise FitError(f"{', '.join(left_out)}: with drive_feedforward the fit's drives carry no gear friction "
+                       "(it acts behind the output torque sensors, and the feed-forward supplies what the "
+                       "measured motion needed), so these cannot be fitted; drop them from the recipe's "
+                       "`device` list (identifying drive friction needs motor currents)")
     if hidden and cfg.drive_feedforward:
         log.warning("%s act between motor and output torque sensor: with drive_feedforward the simulated "
                     "channels do not depend on them (not identifiable; their intervals will say so). "
                     "Identifying drive friction needs motor currents.", ", ".join(hidden))
     sim_cfg = default_sim_config()
-    prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.drive_feedforward else None) for t in trials]
+    if not 0.0 <= cfg.start_transient_s < 1.0:
+        raise FitError(f"start_transient_s = {cfg.start_transient_s}: expected a few samples' worth, "
+                       "0 <= start_transient_s < 1 s")
+    prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.drive_feedforward else None,
+                        cfg.start_transient_s) for t in trials]
     batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
     if cfg.jacobian == "fd" and cfg.fd_step <= 0:
         raise FitError("jacobian = 'fd' needs fd_step > 0 (the central-difference step, unconstrained units)")

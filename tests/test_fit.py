@@ -6,7 +6,6 @@ the data is simulated with the same time step as the fit, with sensor noise adde
 
 import dataclasses
 import logging
-import os
 from pathlib import Path
 
 import jax
@@ -21,7 +20,8 @@ from coexos_id.physics import default_sim_config
 # Not drives.R2.coulomb_nm: the torque sensors sit on the output side of the gears, and the fit's
 # drives follow the measured angles, so a drive's friction changes neither the simulated motion nor
 # the simulated sensor torque -- it is identifiable only from motor currents (measured: -92 % with a
-# 95 % interval of [-100 %, +2,430 %] when it was fitted here at 1 ms).
+# 95 % interval of [-100 %, +2,430 %] when it was fitted here at 1 ms).  Since session 6 the fit's
+# drives carry no gear friction at all and refuse it as an unknown (fit/README.md "Drive friction").
 FITTED_DEVICE = ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n")
 FITTED_PARTICIPANT = ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m")
 NOISE_D, NOISE_T = 2e-4, 0.05
@@ -107,7 +107,22 @@ def test_fit_reaches_the_optimum(recovery, fit_sim):
           np.round(res.cost_history))
     assert end <= at_truth + 2 * np.sqrt(n / 2)            # not stuck above the truth
     assert end > n / 2 - 4 * np.sqrt(n / 2)                # and not fitting the noise
-    assert at_truth < 1.5 * n / 2                          # the model error is a fraction of the noise
+    # The truth costs what the noise alone gives, within 3 standard deviations of chi^2/2: no model
+    # error left that the noise would not hide (before the drives lost their gear friction, session 6:
+    # 4,359 against 3,360 +- 58, the spikes at R2's reversals; fit/README.md "Drive friction").
+    assert at_truth < n / 2 + 3 * np.sqrt(n / 2)
+
+
+def test_drive_friction_is_no_unknown_and_the_start_transient_is_checked(fit_sim):
+    """The fit's drives carry no gear friction (it acts behind the torque sensors): asking to fit it is an error."""
+    raw = fitting.RawTrial("t1", "p01", {}, np.zeros(6), np.ones(2), "I")
+    cfg = fitting.FitConfig(device=("sliders.P3.stiffness_n_per_m", "drives.R2.coulomb_nm"), participant=(),
+                            fit_offsets=False)
+    with pytest.raises(fitting.FitError, match=r"drives\.R2\.coulomb_nm: .*cannot be fitted"):
+        fitting.build_problem([raw], cfg, sim=fit_sim)
+    with pytest.raises(fitting.FitError, match="start_transient_s"):
+        fitting.build_problem([raw], dataclasses.replace(cfg, device=FITTED_DEVICE, start_transient_s=-1.0),
+                              sim=fit_sim)
 
 
 def test_recovers_spring_and_tissue(recovery):
@@ -118,16 +133,15 @@ def test_recovers_spring_and_tissue(recovery):
     assert rel["tissue.upper_arm.elastic_n_per_m"] < 0.10
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known shortfall (issue 4), measured 2026-12-15 at 1 ms with central differences and reweighting "
-    "(12 + 3 iterations with the batched central differences of session 5, 9 + 3 before, to the same "
-    "point): the Newey-West intervals (0.11-0.76 % wide) cover the truth for 3 of "
-    "4 parameters; errors +0.015 / +0.003 / -0.128 / -0.077 % (P3 stiffness, P3 Coulomb, tissue, l0), "
-    "l0's interval [-0.13 %, -0.02 %] misses it.  The truth's own cost was 1.3x the noise floor "
-    "before reweighting: what the drive feed-forward does not reproduce, mostly in T2, a model error "
-    "that biases the estimates; see fit/README.md 'Uncertainty' and 'Jacobians'."))
 def test_confidence_intervals_cover_the_truth(recovery):
-    """95 % intervals contain the truth for >= 80 % of the parameters, and are not uselessly wide."""
+    """95 % intervals contain the truth for >= 80 % of the parameters (here: all 4), and are not uselessly wide.
+
+    One truth and one noise draw: honest 95 % intervals all cover 4 parameters in 81 % of draws; the
+    criterion over draws is test_recovery_and_coverage_over_repeated_seeds.  Until session 6 this was
+    a known failure (l0 missed: the truth itself cost 1.3x the noise floor, from the drives' gear
+    friction at R2's reversals; fit/README.md "Drive friction"); now l0's interval is [-0.11 %, +0.00 %]
+    of the truth -- at its edge, floored at the Gauss-Newton width (the sandwich alone was 0.74x it).
+    """
     truth, res, _ = recovery
     flat = P.to_flat(truth)
     lo, hi = res.ci95
@@ -345,13 +359,13 @@ def test_feedforward_reference_inverts_the_drive_loop():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("COEXOS_SLOW_TESTS") != "1",
-                    reason="3x the recovery fixture's fit (~16-19 min here); set COEXOS_SLOW_TESTS=1 to run")
 def test_recovery_and_coverage_over_repeated_seeds(fit_sim):
     """Issue 4's criteria over fresh truths and noise: springs 2 %, friction 10 %, CIs cover >= 90 %.
 
-    Measured 2026-12-15 (central differences, reweight_channels): 12 of 12 intervals cover, errors
-    <= 0.68 %; without reweighting 10 of 12 (fit/README.md "Jacobians")."""
+    Measured 2026-12-15 (session 6: the drives without gear friction, intervals floored at Gauss-Newton):
+    11 of 12 intervals cover (seed 202 misses l0 by 0.2 %), errors <= 0.27 %; the three fits take
+    about 2.3 min on the 2-core VM, so CI runs it (before: 12 of 12 with reweighting, 16-19 min,
+    skipped unless asked; fit/README.md "Drive friction")."""
     cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
                             torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd",

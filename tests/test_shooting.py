@@ -81,9 +81,10 @@ def test_multiple_shooting_gets_lower_than_single_shooting(slice_problem, fit_si
     """From the same start, a fit with a multiple-shooting stage ends at least as low as single shooting.
 
     On this slice (the first second: settle and the start of the ramp, little to inform the P3
-    spring) single shooting creeps to cost 1,581.7 in 6 iterations (1,581.5 after 12, P3 stiffness at
-    0.33 N/m); after the stage, started from the measured d1-d3, 6 iterations reach 1,523.2 (1,522.1
-    after 12; measured 2026-12-15).
+    spring) single shooting creeps to cost 535.1 in 6 iterations (P3 stiffness 6.6 N/m); after the
+    stage, started from the measured d1-d3, 6 iterations reach 430.8 (P3 stiffness 10.6 N/m; noise
+    floor about 390; measured 2026-12-15, session 6: the drives without gear friction.  Session 5,
+    with it: 1,581.7 against 1,523.2).
     """
     raw, _ = slice_problem
     out = {}
