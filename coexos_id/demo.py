@@ -124,7 +124,8 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     print(f"      the truth lies in the 95 % interval for {sum(r['covered'] for r in held)} of {len(held)} parameters")
     print("      (the intervals hold given everything the fit keeps fixed: the bench-calibrated device and the\n"
           "      participant's measured set-up -- d0, strap positions, segment lengths, each measured to a few mm;\n"
-          "      what those errors move, the fitted values absorb: see benchmarks/demo/README.md)")
+          "      what those errors move, the fitted values absorb; fit/new_patient.toml's [fit.consider] carries\n"
+          "      the set-up's into the intervals, at two refits per entry: see benchmarks/demo/README.md)")
 
     t0 = time.perf_counter()
     print(f"[3/3] compensation controller, {control_s:g} s against the simulated device (lock-step) ...", flush=True)

@@ -406,6 +406,23 @@ def covariance(J: np.ndarray, r: np.ndarray, n_params: int) -> tuple[np.ndarray,
     return cov * s2, s2
 
 
+def consider_covariance(J: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the uncertainty of parameters held fixed adds to the covariance of ``u`` (consider covariance).
+
+    ``J`` (R, n): the weighted residuals' Jacobian with respect to the unknowns; ``C`` (R, m): with
+    respect to the parameters held fixed ("considered"), each column scaled by that parameter's
+    standard deviation.  To first order a fixed value off by one standard deviation moves the
+    least-squares estimate by ``G = -(J^T J)^-1 J^T C``; independent errors add ``G G^T``.
+    Returns ``(G G^T, G)``.
+    """
+    H = J.T @ J
+    try:
+        G = -np.linalg.solve(H, J.T @ C)
+    except np.linalg.LinAlgError:
+        G = -np.linalg.pinv(H) @ (J.T @ C)
+    return G @ G.T, G
+
+
 def time_scores(J: np.ndarray, r: np.ndarray, n_trials: int, m: int) -> np.ndarray:
     """Per-sample contributions ``J_t^T r_t`` to the gradient, (n_trials, m, n).
 

@@ -83,6 +83,9 @@ class FitConfig:
                                          # CPU, vmap on a GPU)
     max_trial_s: float = 60.0
     drive_feedforward: bool = True       # drives follow the measured angles (tracking-error feed-forward)
+    consider: tuple[tuple[str, float], ...] = ()  # ((flat name, sd [SI]), ...): parameters held fixed
+                                         # whose uncertainty the intervals carry (consider covariance; TOML
+                                         # table [fit.consider]; fit/README.md, "Considered parameters")
     start_transient_s: float = 0.02      # samples of each trial's first seconds carry no weight: the
                                          # simulation starts at rest with the drive loop unloaded, a log
                                          # need not (fit/README.md, "Drive friction")
@@ -114,7 +117,13 @@ class FitConfig:
         kw = {}
         for k, v in table.items():
             want = known[k].type
-            if k in ("device", "participant"):
+            if k == "consider":
+                if not isinstance(v, dict) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                      and x > 0 for x in v.values()):
+                    raise FitError(f"{path}: [fit.consider] must be a table of parameter name = standard "
+                                   "deviation (SI, > 0), e.g. \"geometry.d0_m\" = 0.002")
+                v = tuple(sorted((str(n), float(x)) for n, x in v.items()))
+            elif k in ("device", "participant"):
                 if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
                     raise FitError(f"{path}: [fit] {k} must be a list of parameter-name patterns")
                 v = tuple(v)
@@ -265,6 +274,87 @@ def without_drive_friction(p: P.Params) -> P.Params:
     return dataclasses.replace(p, device=dataclasses.replace(p.device, drives=drives))
 
 
+CONSIDER_REFIT_ITERATIONS = 8     # Levenberg-Marquardt iterations of each considered parameter's refit
+
+
+def consider_shifts(pb: Problem, u: np.ndarray, cfg: FitConfig, converged: bool = True,
+                    ) -> tuple[np.ndarray, list[str], list[float]]:
+    """How far the estimate moves when a parameter held fixed is one standard deviation off (consider analysis).
+
+    For each entry of ``cfg.consider`` and each sign: the fixed value moved by one standard
+    deviation, a Levenberg-Marquardt refit from ``u`` (at most ``CONSIDER_REFIT_ITERATIONS``), the
+    move of the unknowns.  Refits of both signs, not the first-order shift ``-(J^T J)^-1 J^T C``
+    (``fit.consider_covariance``): on the recovery problem a 0.5 mm error of d0 moved l0 by 30-38
+    standard errors one way and 9 the other, against 12 from first order (fit/README.md,
+    "Considered parameters").  The fixed values are data of the batch, so nothing recompiles.  A
+    device parameter is one entry shared by every trial; a participant's (set-up, anthropometrics)
+    one per participant, their measurement errors being independent; entries that change no
+    residual are skipped.  Returns ``(shifts (n_unknowns, 2 m), labels, sds)``, the columns of the
+    +1 sd refits first, then of the -1 sd ones; the covariance they add is ``shifts @ shifts.T / 2``.
+    ``converged = False`` (``u`` is not the optimum): the moves are taken against a refit of the
+    unshifted problem, so that what the refits still converge does not count as a shift.
+    """
+    owners = [t.participant for t in pb.trials]
+    r0, J0, _ = pb.evaluate(u, "recipe")
+    cost0 = 0.5 * float(r0 @ r0)
+    ref = u if converged else _refit(pb, u, r0, J0, cfg)
+    plus, minus, labels, sds = [], [], [], []
+    for name, sd in cfg.consider:
+        groups = ([(name, [True] * len(owners))] if name.startswith(DEVICE_PREFIXES) else
+                  [(f"{pid}/{name}", [o == pid for o in owners]) for pid in pb.participants])
+        for label, mask in groups:
+            moved = []
+            for sign in (1.0, -1.0):
+                shifted = with_fixed_shift(pb, name, sign * sd, mask)
+                r = shifted.evaluate(u)[0]
+                if 0.5 * float(r @ r) == cost0:
+                    break                                 # the parameter does not reach these trials
+                moved.append(_refit(shifted, u, r, J0, cfg) - ref)
+            if len(moved) == 2:
+                plus.append(moved[0])
+                minus.append(moved[1])
+                labels.append(label)
+                sds.append(sd)
+    if not labels:
+        return np.zeros((u.size, 0)), [], []
+    return np.stack(plus + minus, axis=1), labels, sds
+
+
+def _refit(pb: Problem, u: np.ndarray, r: np.ndarray, J: np.ndarray, cfg: FitConfig) -> np.ndarray:
+    """A plain Levenberg-Marquardt refit from ``u`` (residual ``r``, Jacobian ``J`` of a nearby problem)."""
+    lam, cost = cfg.lambda0, 0.5 * float(r @ r)
+    for _ in range(CONSIDER_REFIT_ITERATIONS):
+        for _ in range(10):
+            du = F.lm_step(J, r, lam)
+            if cfg.max_step > 0 and np.max(np.abs(du)) > cfg.max_step:
+                du = du * (cfg.max_step / np.max(np.abs(du)))
+            r_new = pb.evaluate(u + du)[0]
+            c_new = 0.5 * float(r_new @ r_new)
+            if np.isfinite(c_new) and c_new < cost:
+                converged = cost - c_new < cfg.tolerance * cost
+                u, r, cost, lam = u + du, r_new, c_new, lam / 3.0
+                break
+            lam *= 4.0
+        else:
+            break
+        if converged:
+            break
+        J = pb.evaluate(u, "recipe")[1]
+    return u
+
+
+def with_fixed_shift(pb: Problem, name: str, delta: float, mask=None) -> Problem:
+    """``pb`` with the fixed parameter ``name`` moved by ``delta`` (in the trials where ``mask``; default all)."""
+    mask = [True] * len(pb.trials) if mask is None else mask
+    batch = pb.batch
+    bases = [jax.tree.map(lambda a, k=k: np.asarray(a[k]), batch.base) for k in range(len(mask))]
+    bases = [P.with_values(b, (name,), np.array([P.to_flat(b)[name] + delta])) if m else b
+             for b, m in zip(bases, mask)]
+    stacked = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *bases)
+    stacked = jax.tree.map(lambda new, old: np.asarray(new, dtype=np.asarray(old).dtype), stacked, batch.base)
+    return dataclasses.replace(pb, batch=dataclasses.replace(batch, base=stacked))
+
+
 def pad_batch(trials: list[F.TrialData], n_sims: list[int], cfg: FitConfig) -> F.TrialData:
     """Pad every trial to the longest one (padding carries zero weight) and stack."""
     n = max(n_sims)
@@ -404,6 +494,18 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | No
                     "channels do not depend on them (not identifiable; their intervals will say so). "
                     "Identifying drive friction needs motor currents.", ", ".join(hidden))
     sim_cfg = default_sim_config()
+    fitted = set(device_names) | set(part_names)
+    known = P.to_flat(base)
+    for name, sd in cfg.consider:
+        if name not in known:
+            raise FitError(f"consider: unknown parameter {name!r} (`coexos-id params --list` lists the names)")
+        if name in fitted:
+            raise FitError(f"consider: {name} is fitted; only parameters held fixed can be considered")
+        if name.startswith("drives."):
+            raise FitError(f"consider: {name}: the drives' parameters enter the feed-forward built before the "
+                           "fit and cannot be considered")
+        if not sd > 0:
+            raise FitError(f"consider: {name}: the standard deviation must be > 0, got {sd}")
     if not 0.0 <= cfg.start_transient_s < 1.0:
         raise FitError(f"start_transient_s = {cfg.start_transient_s}: expected a few samples' worth, "
                        "0 <= start_transient_s < 1 s")
@@ -619,6 +721,18 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
                            sd_inflation_vs_gauss_newton=[float(v) for v in info["sd_inflation"]])
     else:
         cov = cov_gn
+    if cfg.consider:
+        shifts, c_labels, c_sds = consider_shifts(pb, u, cfg, converged)
+        extra = 0.5 * shifts @ shifts.T
+        dxdu_c = np.asarray(F.dphys_du(u, lo, hi))
+        m = len(c_labels)
+        uncertainty["considered"] = {
+            "parameters": dict(zip(c_labels, c_sds)),
+            "sd_inflation": [float(v) for v in np.sqrt(1.0 + np.diag(extra) / np.maximum(np.diag(cov), 1e-300))],
+            "shift_per_sd": {lab: {"+1 sd": dict(zip(layout.labels(), (dxdu_c * shifts[:, j]).tolist())),
+                                   "-1 sd": dict(zip(layout.labels(), (dxdu_c * shifts[:, m + j]).tolist()))}
+                             for j, lab in enumerate(c_labels)}}
+        cov = cov + extra
     ci = F.confidence_intervals(u, cov, lo, hi)
     uncertainty["ci95_relative_width"] = [float(v) for v in (ci[1] - ci[0]) / np.where(x == 0, 1.0, np.abs(x))]
     sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))

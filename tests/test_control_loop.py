@@ -111,7 +111,11 @@ def test_session_writes_a_trial_that_equals_the_loop_and_the_plant(watched, fast
 
 def test_time_offsets_between_streams_are_measured(watched, tmp_path, fast):
     """The device's frames were delayed by 3 ms for the whole session: the importer's offsets of the
-    drives' TPDOs show it; a session without the delay does not."""
+    drives' TPDOs show it; a session without the delay does not.
+
+    Against the same channel of the undelayed session, not against 3 ms: the offsets are wall-clock
+    times in the log and include what the machine's load adds to both sessions (a loaded CI run
+    measured 3.4 ms without the delay)."""
     res, _ = watched
     imp = canlog.import_can_log(res.out_dir / "bus.blf", fast)
     off = imp.report["time_offsets"]
@@ -120,7 +124,8 @@ def test_time_offsets_between_streams_are_measured(watched, tmp_path, fast):
     cfg = SessionConfig(params_path=None, mode="transparent", profile_path=fast, sim=True, realtime=False,
                         spec=protocol.experiment("IV"), duration_s=0.2, out_dir=tmp_path / "nodelay")
     imp2 = canlog.import_can_log(run_session(cfg).out_dir / "bus.blf", fast)
-    assert imp2.report["time_offsets"]["R2.tpdo1"]["median_s"] < 3e-3 <= min(tpdo)
+    base = imp2.report["time_offsets"]["R2.tpdo1"]["median_s"]
+    assert off["R2.tpdo1"]["median_s"] - base > 1.5e-3      # the 3 ms delay, less the two sessions' jitter
     assert any("offset after SYNC" in line for line in imp.lines())
 
 

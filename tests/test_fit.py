@@ -113,8 +113,9 @@ def test_fit_reaches_the_optimum(recovery, fit_sim):
     assert at_truth < n / 2 + 3 * np.sqrt(n / 2)
 
 
-def test_drive_friction_is_no_unknown_and_the_start_transient_is_checked(fit_sim):
-    """The fit's drives carry no gear friction (it acts behind the torque sensors): asking to fit it is an error."""
+def test_recipe_refuses_drive_friction_bad_start_transients_and_bad_considered_parameters(fit_sim, tmp_path):
+    """The fit's drives carry no gear friction (it acts behind the torque sensors): asking to fit it is an error;
+    so are a negative start transient and [fit.consider] entries that are unknown, fitted or not positive."""
     raw = fitting.RawTrial("t1", "p01", {}, np.zeros(6), np.ones(2), "I")
     cfg = fitting.FitConfig(device=("sliders.P3.stiffness_n_per_m", "drives.R2.coulomb_nm"), participant=(),
                             fit_offsets=False)
@@ -123,6 +124,18 @@ def test_drive_friction_is_no_unknown_and_the_start_transient_is_checked(fit_sim
     with pytest.raises(fitting.FitError, match="start_transient_s"):
         fitting.build_problem([raw], dataclasses.replace(cfg, device=FITTED_DEVICE, start_transient_s=-1.0),
                               sim=fit_sim)
+    for consider, msg in (((("geometry.d9_m", 0.002),), "unknown parameter 'geometry.d9_m'"),
+                          ((("sliders.P3.stiffness_n_per_m", 2.0),), "is fitted"),
+                          ((("drives.R2.armature_kg_m2", 0.1),), "cannot be considered")):
+        with pytest.raises(fitting.FitError, match=msg):
+            fitting.build_problem([raw], dataclasses.replace(cfg, device=FITTED_DEVICE, consider=consider),
+                                  sim=fit_sim)
+    recipe = tmp_path / "r.toml"
+    recipe.write_text('[fit]\nmax_iterations = 2\n[fit.consider]\n"geometry.d0_m" = -0.002\n')
+    with pytest.raises(fitting.FitError, match=r"r\.toml: \[fit\.consider\] must be a table"):
+        fitting.FitConfig.load(recipe)
+    recipe.write_text('[fit]\n[fit.consider]\n"geometry.d0_m" = 0.002\n"arm.forearm_length_m" = 5e-3\n')
+    assert fitting.FitConfig.load(recipe).consider == (("arm.forearm_length_m", 0.005), ("geometry.d0_m", 0.002))
 
 
 def test_recovers_spring_and_tissue(recovery):
@@ -333,6 +346,76 @@ def test_sandwich_intervals_are_honest_for_correlated_residuals():
     print("GN/true", ratio_gn, "HAC/true", ratio_hac)
     assert np.all(ratio_gn < 0.5)                          # the plain intervals are several times too narrow
     assert np.all((ratio_hac > 0.7) & (ratio_hac < 1.4))   # the sandwich is right within the kernel's bias
+
+
+def test_considered_setup_error_moves_the_fit_as_predicted(recovery, fit_sim):
+    """A set-up measured 0.5 mm off moves the estimates as ``fitting.consider_shifts`` says; first order does not.
+
+    Data from the truth with d0 (R2 above the GH) 0.5 mm higher than the fit holds it, the same noise:
+    the refit's move against the consider analysis's -1 sd refit (the fit's d0 0.5 mm below what made
+    the data) and against the first-order shift of ``fit.consider_covariance``.  Compared on l0 and
+    P3's Coulomb friction; the P3 spring and the tissue in series with it sit in a valley (singular
+    value 0.026 of 100) along which no short refit says where it ends.
+    """
+    truth, res, cfg = recovery
+    sd = 5e-4
+    cfg = dataclasses.replace(cfg, reweight_channels=False, consider=(("geometry.d0_m", sd),))
+    pb = fitting.build_problem(res.trials, cfg, sim=fit_sim, u_start=res.u)
+    shifts, labels, _ = fitting.consider_shifts(pb, res.u, cfg)
+    assert labels == ["p01/geometry.d0_m"] and shifts.shape == (4, 2)
+    flat = P.to_flat(truth)
+    flat["geometry.d0_m"] += sd
+    shifted = _trials(fit_sim, P.from_flat(flat), ("I", "III"), seed=7)
+    refit = fitting.run_fit(shifted, dataclasses.replace(cfg, max_iterations=8), progress=False,
+                            sim=fit_sim, u_start=res.u)
+    moved, predicted = refit.u - res.u, shifts[:, 1]
+    _, J, _ = pb.evaluate(res.u, "recipe")
+    C = 0.5 * (fitting.with_fixed_shift(pb, "geometry.d0_m", sd).evaluate(res.u)[0]
+               - fitting.with_fixed_shift(pb, "geometry.d0_m", -sd).evaluate(res.u)[0])
+    first_order = F.consider_covariance(J, C[:, None])[1][:, 0] * -1.0
+    sd_u = np.sqrt(np.diag(res.cov_u))
+    print("move in sd of the estimate: refit", moved / sd_u, "consider, -1 sd", predicted / sd_u,
+          "+1 sd", shifts[:, 0] / sd_u, "first order", first_order / sd_u)
+    k = [res.layout.labels().index(n) for n in ("sliders.P3.coulomb_n", "p01/shoulder.l0_m")]
+    assert np.all(np.abs(moved[k]) > 3 * sd_u[k])         # moves the noise could not hide
+    np.testing.assert_allclose(predicted[k], moved[k], rtol=0.35)
+    assert np.abs(first_order[k[1]] - moved[k[1]]) > 2 * np.abs(predicted[k[1]] - moved[k[1]])
+    # run_fit with [fit.consider] widens the intervals by what the refits moved: l0 by far the most
+    considered = refit.uncertainty["considered"]
+    print("considered", considered["parameters"], "sd inflation", considered["sd_inflation"])
+    assert list(considered["parameters"]) == ["p01/geometry.d0_m"]
+    assert considered["sd_inflation"][k[1]] > 3 and min(considered["sd_inflation"]) >= 1.0
+    lo, hi = refit.ci95
+    print("l0 interval with d0 considered", lo[k[1]], hi[k[1]], "truth", P.to_flat(truth)["shoulder.l0_m"])
+
+
+def test_consider_covariance_carries_the_error_of_parameters_held_fixed():
+    """A fixed parameter measured with error biases the estimate; the consider covariance predicts the spread.
+
+    Linear model y = A theta + B s + noise, s drawn around its measured value on every draw but held at
+    the measurement by the fit (as the set-up d0 and strap positions are): the spread of the estimate
+    over draws against s^2 (J^T J)^-1 alone and with ``fit.consider_covariance``.
+    """
+    rng = np.random.default_rng(11)
+    t = np.linspace(0, 1, 200)
+    A = np.stack([np.sin(3 * t), t], 1)
+    B = np.stack([np.sin(3 * t) + 0.3 * t, np.cos(2 * t)], 1)      # confounded with A's first column
+    sigma, sd_s = 0.05, np.array([0.02, 0.01])
+    theta, s0 = np.array([1.0, -0.5]), np.array([0.1, 0.2])
+    est = []
+    for _ in range(3000):
+        s_true = s0 + sd_s * rng.standard_normal(2)
+        y = A @ theta + B @ s_true + sigma * rng.standard_normal(t.size)
+        est.append(np.linalg.lstsq(A, y - B @ s0, rcond=None)[0])
+    spread = np.std(est, axis=0)
+    J, C = A / sigma, (B / sigma) * sd_s                          # weighted residual (A th + B s - y) / sigma
+    gn = np.linalg.inv(J.T @ J)                                   # noise alone (s^2 = 1 by construction)
+    extra, G = F.consider_covariance(J, C)
+    np.testing.assert_allclose(G, -np.linalg.lstsq(A, B, rcond=None)[0] * sd_s, rtol=1e-9)
+    pred_gn, pred = np.sqrt(np.diag(gn)), np.sqrt(np.diag(gn + extra))
+    print("spread", spread, "noise alone", pred_gn, "with consider", pred)
+    assert pred_gn[0] < 0.5 * spread[0] and pred_gn[1] < 0.8 * spread[1]   # the fixed parameters matter
+    np.testing.assert_allclose(pred, spread, rtol=0.06)           # ... and the consider covariance has them
 
 
 def test_feedforward_reference_inverts_the_drive_loop():
