@@ -277,7 +277,7 @@ def without_drive_friction(p: P.Params) -> P.Params:
 CONSIDER_REFIT_ITERATIONS = 8     # Levenberg-Marquardt iterations of each considered parameter's refit
 
 
-def consider_shifts(pb: Problem, u: np.ndarray, cfg: FitConfig, converged: bool = True,
+def consider_shifts(pb: Problem, u: np.ndarray, cfg: FitConfig, converged: bool = True, r0=None, J0=None,
                     ) -> tuple[np.ndarray, list[str], list[float]]:
     """How far the estimate moves when a parameter held fixed is one standard deviation off (consider analysis).
 
@@ -293,9 +293,11 @@ def consider_shifts(pb: Problem, u: np.ndarray, cfg: FitConfig, converged: bool 
     +1 sd refits first, then of the -1 sd ones; the covariance they add is ``shifts @ shifts.T / 2``.
     ``converged = False`` (``u`` is not the optimum): the moves are taken against a refit of the
     unshifted problem, so that what the refits still converge does not count as a shift.
+    ``r0``, ``J0``: the objective and its Jacobian at ``u`` where the caller has them.
     """
     owners = [t.participant for t in pb.trials]
-    r0, J0, _ = pb.evaluate(u, "recipe")
+    if r0 is None or J0 is None:
+        r0, J0, _ = pb.evaluate(u, "recipe")
     cost0 = 0.5 * float(r0 @ r0)
     ref = u if converged else _refit(pb, u, r0, J0, cfg)
     plus, minus, labels, sds = [], [], [], []
@@ -350,8 +352,8 @@ def with_fixed_shift(pb: Problem, name: str, delta: float, mask=None) -> Problem
     bases = [jax.tree.map(lambda a, k=k: np.asarray(a[k]), batch.base) for k in range(len(mask))]
     bases = [P.with_values(b, (name,), np.array([P.to_flat(b)[name] + delta])) if m else b
              for b, m in zip(bases, mask)]
-    stacked = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *bases)
-    stacked = jax.tree.map(lambda new, old: np.asarray(new, dtype=np.asarray(old).dtype), stacked, batch.base)
+    stacked = jax.tree.map(lambda old, *x: np.stack([np.asarray(v) for v in x]).astype(np.asarray(old).dtype),
+                           batch.base, *bases)            # the batch's dtypes: no recompile
     return dataclasses.replace(pb, batch=dataclasses.replace(batch, base=stacked))
 
 
@@ -722,7 +724,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     else:
         cov = cov_gn
     if cfg.consider:
-        shifts, c_labels, c_sds = consider_shifts(pb, u, cfg, converged)
+        shifts, c_labels, c_sds = consider_shifts(pb, u, cfg, converged, r, J)
         extra = 0.5 * shifts @ shifts.T
         dxdu_c = np.asarray(F.dphys_du(u, lo, hi))
         m = len(c_labels)
