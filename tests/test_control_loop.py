@@ -113,19 +113,21 @@ def test_time_offsets_between_streams_are_measured(watched, tmp_path, fast):
     """The device's frames were delayed by 3 ms for the whole session: the importer's offsets of the
     drives' TPDOs show it; a session without the delay does not.
 
-    Against the same channel of the undelayed session, not against 3 ms: the offsets are wall-clock
-    times in the log and include what the machine's load adds to both sessions (a loaded CI run
-    measured 3.4 ms without the delay)."""
+    The offsets are wall-clock times in the log: the machine's load adds to them in both sessions
+    (a loaded CI run measured medians of 2.8 ms without the delay and 3.9 ms with it). The injected delay
+    is a floor, load only adds: so the earliest frame of each stream is what tells the two apart."""
     res, _ = watched
     imp = canlog.import_can_log(res.out_dir / "bus.blf", fast)
     off = imp.report["time_offsets"]
-    tpdo = [off[f"{j}.tpdo{k}"]["median_s"] for j in names.ACTIVE_JOINTS for k in (1, 2)] + [off["draw_wire.tpdo1"]["median_s"]]
-    assert min(tpdo) >= 3e-3
+    drives = [f"{j}.tpdo{k}" for j in names.ACTIVE_JOINTS for k in (1, 2)]
+    assert min(off[s]["min_s"] for s in drives) >= 3e-3                  # not one drive frame came sooner
+    assert off["draw_wire.tpdo1"]["median_s"] >= 3e-3
     cfg = SessionConfig(params_path=None, mode="transparent", profile_path=fast, sim=True, realtime=False,
                         spec=protocol.experiment("IV"), duration_s=0.2, out_dir=tmp_path / "nodelay")
     imp2 = canlog.import_can_log(run_session(cfg).out_dir / "bus.blf", fast)
-    base = imp2.report["time_offsets"]["R2.tpdo1"]["median_s"]
-    assert off["R2.tpdo1"]["median_s"] - base > 1.5e-3      # the 3 ms delay, less the two sessions' jitter
+    base = imp2.report["time_offsets"]
+    # without the delay the earliest frames come within the cycle (0.4 ms here, unloaded)
+    assert max(base[s]["min_s"] for s in drives) < min(off[s]["min_s"] for s in drives) - 1.5e-3
     assert any("offset after SYNC" in line for line in imp.lines())
 
 
