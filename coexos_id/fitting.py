@@ -86,6 +86,7 @@ class FitConfig:
     consider: tuple[tuple[str, float], ...] = ()  # ((flat name, sd [SI]), ...): parameters held fixed
                                          # whose uncertainty the intervals carry (consider covariance; TOML
                                          # table [fit.consider]; fit/README.md, "Considered parameters")
+    consider_iterations: int = 8         # Levenberg-Marquardt iterations of each considered parameter's refit
     start_transient_s: float = 0.02      # samples of each trial's first seconds carry no weight: the
                                          # simulation starts at rest with the drive loop unloaded, a log
                                          # need not (fit/README.md, "Drive friction")
@@ -137,6 +138,8 @@ class FitConfig:
                 raise FitError(f"{path}: [fit] optimizer must be one of {list(OPTIMIZERS)}, got {v!r}")
             elif k in ("shooting_segments", "shooting_iterations") and isinstance(v, int) and v < 1:
                 raise FitError(f"{path}: [fit] {k} must be at least 1 (shooting_segments = 1: single shooting)")
+            elif k == "consider_iterations" and isinstance(v, int) and not isinstance(v, bool) and v < 1:
+                raise FitError(f"{path}: [fit] consider_iterations must be at least 1, got {v}")
             elif k == "jacobian" and v not in F.JACOBIAN_MODES:
                 raise FitError(f"{path}: [fit] jacobian must be one of {list(F.JACOBIAN_MODES)}, got {v!r}")
             elif "bool" in str(want) and not isinstance(v, bool):
@@ -274,15 +277,12 @@ def without_drive_friction(p: P.Params) -> P.Params:
     return dataclasses.replace(p, device=dataclasses.replace(p.device, drives=drives))
 
 
-CONSIDER_REFIT_ITERATIONS = 8     # Levenberg-Marquardt iterations of each considered parameter's refit
-
-
 def consider_shifts(pb: Problem, u: np.ndarray, cfg: FitConfig, converged: bool = True, r0=None, J0=None,
                     ) -> tuple[np.ndarray, list[str], list[float]]:
     """How far the estimate moves when a parameter held fixed is one standard deviation off (consider analysis).
 
     For each entry of ``cfg.consider`` and each sign: the fixed value moved by one standard
-    deviation, a Levenberg-Marquardt refit from ``u`` (at most ``CONSIDER_REFIT_ITERATIONS``), the
+    deviation, a Levenberg-Marquardt refit from ``u`` (at most ``cfg.consider_iterations``), the
     move of the unknowns.  Refits of both signs, not the first-order shift ``-(J^T J)^-1 J^T C``
     (``fit.consider_covariance``): on the recovery problem a 0.5 mm error of d0 moved l0 by 30-38
     standard errors one way and 9 the other, against 12 from first order (fit/README.md,
@@ -323,26 +323,119 @@ def consider_shifts(pb: Problem, u: np.ndarray, cfg: FitConfig, converged: bool 
 
 
 def _refit(pb: Problem, u: np.ndarray, r: np.ndarray, J: np.ndarray, cfg: FitConfig) -> np.ndarray:
-    """A plain Levenberg-Marquardt refit from ``u`` (residual ``r``, Jacobian ``J`` of a nearby problem)."""
-    lam, cost = cfg.lambda0, 0.5 * float(r @ r)
-    for _ in range(CONSIDER_REFIT_ITERATIONS):
-        for _ in range(10):
-            du = F.lm_step(J, r, lam)
-            if cfg.max_step > 0 and np.max(np.abs(du)) > cfg.max_step:
-                du = du * (cfg.max_step / np.max(np.abs(du)))
-            r_new = pb.evaluate(u + du)[0]
-            c_new = 0.5 * float(r_new @ r_new)
-            if np.isfinite(c_new) and c_new < cost:
-                converged = cost - c_new < cfg.tolerance * cost
-                u, r, cost, lam = u + du, r_new, c_new, lam / 3.0
+    """A Levenberg-Marquardt refit from ``u`` (residual ``r``, Jacobian ``J`` of a nearby problem): the
+    fit's own loop (:func:`levenberg_marquardt`), at most ``cfg.consider_iterations`` iterations."""
+    return levenberg_marquardt(pb, cfg, u, r, J, None, iterations=cfg.consider_iterations,
+                               final_jacobian=False).u
+
+
+@dataclasses.dataclass
+class LMState:
+    """Where :func:`levenberg_marquardt` stopped: the point, its residual (and Jacobian, unless the
+    caller did not want the last one), the damping, the costs, iterations run and central-difference
+    Jacobians taken."""
+    u: np.ndarray
+    r: np.ndarray
+    J: np.ndarray
+    r_t: object
+    lam: float
+    history: list
+    iterations: int
+    converged: bool
+    n_fd: int
+    sane: object          # the test of a Jacobian against the first one's column norms (_jacobian_check)
+
+
+def levenberg_marquardt(pb: Problem, cfg: FitConfig, u: np.ndarray, r: np.ndarray, J: np.ndarray, r_t, *,
+                        iterations: int, lam: float | None = None, history: list | None = None,
+                        final_jacobian: bool = True, on_step=None) -> LMState:
+    """The fit's Levenberg-Marquardt loop on ``pb``'s recipe objective, from ``u`` with ``r``, ``J``.
+
+    Each iteration: steps ``F.lm_step(J, r, lam)`` clipped to ``cfg.max_step``, lambda x4 until the cost
+    falls (10 tries), /3 after a step.  With exact Jacobians (``jacobian != "fd"``, ``fd_step > 0``) it
+    guards them: where a column grows past ``cfg.jacobian_blowup`` times its start value, or the last
+    step's gain ratio was below 1/4 (a rough cost), the step uses central differences; where no step of
+    the exact Jacobian helps, it retries once with them.  Stops when no step lowers the cost
+    (converged), the relative fall is below ``cfg.tolerance``, or after ``iterations``.
+    ``final_jacobian = False``: the Jacobian at the end point is not computed (``J`` is the last one used).
+    ``on_step(state)`` after every accepted step (checkpoint, progress bar).
+    """
+    lam = cfg.lambda0 if lam is None else lam
+    cost = 0.5 * float(r @ r)
+    history = [cost] if not history else list(history)
+    guard = _guarded(pb, cfg)
+    sane = _jacobian_check(J, cfg)
+    st = LMState(u, r, J, r_t, lam, history, 0, False, 0, sane)
+    use_fd = False
+    for it in range(iterations):
+        st.iterations = it + 1
+        if guard and (use_fd or not sane(st.J)):
+            # Forward-mode tangents grow without bound where the stick-slip of a slider turns chaotic
+            # (fit/README.md, "Uncertainty"): the exact derivative of that point is useless for a step,
+            # and so is a linear model that predicted the last step badly.
+            log.info("iteration %d: %s; using central differences (step %.3g)", it + 1,
+                     "the linear model predicted the last step badly" if use_fd and sane(st.J)
+                     else "the exact Jacobian explodes (stick-slip)", cfg.fd_step)
+            st.J = _fd_jacobian(pb, st.u)
+            st.n_fd += 1
+        accepted = False
+        for attempt in range(2):
+            for _ in range(10):                       # inner loop: raise lambda until the step helps
+                du = F.lm_step(st.J, st.r, st.lam)
+                if cfg.max_step > 0 and np.max(np.abs(du)) > cfg.max_step:
+                    du = du * (cfg.max_step / np.max(np.abs(du)))     # trust region in unconstrained units
+                r_new = pb.evaluate(st.u + du)[0]
+                cost_new = 0.5 * float(r_new @ r_new) if np.all(np.isfinite(r_new)) else math.inf
+                if cost_new < cost:
+                    accepted = True
+                    break
+                st.lam *= 4.0
+            if accepted or not guard or attempt == 1:
                 break
-            lam *= 4.0
-        else:
+            log.info("iteration %d: no step of the exact Jacobian helps; retrying with central differences", it + 1)
+            st.J = _fd_jacobian(pb, st.u)
+            st.n_fd += 1
+            st.lam = cfg.lambda0
+        if not accepted:
+            log.info("no step lowers the cost any more (lambda %.3g): converged", st.lam)
+            st.converged = True
             break
-        if converged:
+        predicted = cost - 0.5 * float(np.sum((st.r + st.J @ du) ** 2))
+        use_fd = (cost - cost_new) < 0.25 * predicted          # gain ratio below 1/4: a rough cost
+        rel = (cost - cost_new) / max(cost, 1e-300)
+        st.u, st.r, cost = st.u + du, r_new, cost_new
+        st.lam = max(st.lam / 3.0, 1e-9)
+        st.history.append(cost)
+        st.converged = rel < cfg.tolerance or np.max(np.abs(du)) < 1e-8
+        if final_jacobian or not (st.converged or it + 1 == iterations):
+            st.r, st.J, st.r_t = pb.evaluate(st.u, "recipe")
+        if on_step is not None:
+            on_step(st)
+        if st.converged:
             break
-        J = pb.evaluate(u, "recipe")[1]
-    return u
+    return st
+
+
+def _guarded(pb: Problem, cfg: FitConfig) -> bool:
+    """Whether exact Jacobians are checked and replaced by central differences where they mislead
+    (with ``jacobian = "fd"`` every Jacobian is one already)."""
+    return cfg.fd_step > 0 and pb.jacobian_mode != "fd"
+
+
+def _fd_jacobian(pb: Problem, u: np.ndarray) -> np.ndarray:
+    """Central differences at a macroscopic step: the slope of a cost that is rough at small scales."""
+    return pb.evaluate(u, "fd")[1]
+
+
+def _jacobian_check(J0: np.ndarray, cfg: FitConfig):
+    """A test of later Jacobians against the column norms of ``J0``: finite and no column grown past
+    ``cfg.jacobian_blowup`` times its norm there (the scale of an exploding Jacobian)."""
+    ref_norms = np.maximum(np.linalg.norm(J0, axis=0), 1e-300)
+
+    def sane(J) -> bool:
+        norms = np.linalg.norm(J, axis=0)
+        return bool(np.all(np.isfinite(J)) and np.all(norms < cfg.jacobian_blowup * ref_norms))
+    return sane
 
 
 def with_fixed_shift(pb: Problem, name: str, delta: float, mask=None) -> Problem:
@@ -610,76 +703,23 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
     cost = 0.5 * float(r @ r)
     if not history:
         history = [cost]
-    # Column norms of the first Jacobian: the scale against which an exploding one is recognised.
-    ref_norms = np.maximum(np.linalg.norm(J, axis=0), 1e-300)
-    n_fd = 0
-    # Guard the exact Jacobians with central differences where they explode or mislead (with
-    # jacobian = "fd" every Jacobian is one already).
-    guard = cfg.fd_step > 0 and pb.jacobian_mode != "fd"
-
-    def fd_jacobian(u):
-        """Central differences at a macroscopic step: the slope of a cost that is rough at small scales."""
-        return pb.evaluate(u, "fd")[1]
-
-    def sane(J):
-        norms = np.linalg.norm(J, axis=0)
-        return bool(np.all(np.isfinite(J)) and np.all(norms < cfg.jacobian_blowup * ref_norms))
-
     bar = _progress(cfg.max_iterations, progress)
-    converged = False
-    it = it0
-    use_fd = False
-    lm_iterations = range(it0, cfg.max_iterations)
+    converged, n_fd, it, sane = False, 0, it0 - 1, _jacobian_check(J, cfg)
     if cfg.optimizer != "levenberg-marquardt":
         u, r, J, r_t, history, it, converged = _optax_minimize(pb, cfg, u, r, J, r_t, history, it0, bar, checkpoint)
-        cost, lm_iterations = 0.5 * float(r @ r), ()
-    for it in lm_iterations:
-        if guard and (use_fd or not sane(J)):
-            # Forward-mode tangents grow without bound where the stick-slip of a slider turns chaotic
-            # (fit/README.md, "Uncertainty"): the exact derivative of that point is useless for a step,
-            # and so is a linear model that predicted the last step badly.
-            log.info("iteration %d: %s; using central differences (step %.3g)", it + 1,
-                     "the linear model predicted the last step badly" if use_fd and sane(J)
-                     else "the exact Jacobian explodes (stick-slip)", cfg.fd_step)
-            J = fd_jacobian(u)
-            n_fd += 1
-        accepted = False
-        for attempt in range(2):
-            for _ in range(10):                       # inner loop: raise lambda until the step helps
-                du = F.lm_step(J, r, lam)
-                if cfg.max_step > 0 and np.max(np.abs(du)) > cfg.max_step:
-                    du = du * (cfg.max_step / np.max(np.abs(du)))     # trust region in unconstrained units
-                r_new, _, _ = evaluate(u + du, False)
-                cost_new = 0.5 * float(r_new @ r_new) if np.all(np.isfinite(r_new)) else math.inf
-                if cost_new < cost:
-                    accepted = True
-                    break
-                lam *= 4.0
-            if accepted or not guard or attempt == 1:
-                break
-            log.info("iteration %d: no step of the exact Jacobian helps; retrying with central differences", it + 1)
-            J = fd_jacobian(u)
-            n_fd += 1
-            lam = cfg.lambda0
-        if not accepted:
-            log.info("no step lowers the cost any more (lambda %.3g): converged", lam)
-            converged = True
-            break
-        predicted = cost - 0.5 * float(np.sum((r + J @ du) ** 2))
-        use_fd = (cost - cost_new) < 0.25 * predicted          # gain ratio below 1/4: a rough cost
-        rel = (cost - cost_new) / max(cost, 1e-300)
-        u = u + du
-        cost = cost_new
-        lam = max(lam / 3.0, 1e-9)
-        history.append(cost)
-        r, J, r_t = evaluate(u, True)
-        if checkpoint is not None:
-            P.write_json_atomic(checkpoint, {"labels": layout.labels(), "u": u.tolist(), "lambda": lam,
-                                             "history": history, "iteration": it + 1})
-        bar(it + 1, cost, lam)
-        if rel < cfg.tolerance or np.max(np.abs(du)) < 1e-8:
-            converged = True
-            break
+        cost = 0.5 * float(r @ r)
+    elif cfg.max_iterations > it0:
+        def on_step(st):
+            if checkpoint is not None:
+                P.write_json_atomic(checkpoint, {"labels": layout.labels(), "u": st.u.tolist(), "lambda": st.lam,
+                                                 "history": st.history, "iteration": it0 + st.iterations})
+            bar(it0 + st.iterations, st.history[-1], st.lam)
+
+        st = levenberg_marquardt(pb, cfg, u, r, J, r_t, iterations=cfg.max_iterations - it0, lam=lam,
+                                 history=history, on_step=on_step)
+        u, r, J, r_t, lam, history = st.u, st.r, st.J, st.r_t, st.lam, st.history
+        converged, n_fd, sane = st.converged, st.n_fd, st.sane
+        it, cost = it0 + st.iterations - 1, history[-1]
     bar(None, cost, lam)
 
     if cfg.reweight_channels:
@@ -707,10 +747,10 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
                 return res
 
     x = np.asarray(F.to_physical(u, lo, hi))
-    if guard and (n_fd > 0 or not sane(J)):
+    if _guarded(pb, cfg) and (n_fd > 0 or not sane(J)):
         # The cost was rough somewhere on the way: the intervals use the slope at the scale of the
         # finite-difference step, not the exact derivative of one (possibly chaotic) trajectory.
-        J = fd_jacobian(u)
+        J = _fd_jacobian(pb, u)
         n_fd += 1
     cov_gn, s2 = F.covariance(J, r, layout.size)
     uncertainty = {"method": cfg.intervals, "residual_variance": s2, "jacobian": pb.jacobian_mode,
