@@ -122,10 +122,17 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     print(format_table(rows, indent="      "))
     held = [r for r in rows if r["covered"] is not None]
     print(f"      the truth lies in the 95 % interval for {sum(r['covered'] for r in held)} of {len(held)} parameters")
-    print("      (the intervals hold given everything the fit keeps fixed: the bench-calibrated device and the\n"
-          "      participant's measured set-up -- d0, strap positions, segment lengths, each measured to a few mm;\n"
-          "      what those errors move, the fitted values absorb; fit/new_patient.toml's [fit.consider] carries\n"
-          "      the set-up's into the intervals, at two refits per entry: see benchmarks/demo/README.md)")
+    considered = result.uncertainty.get("considered", {}).get("parameters", {})
+    if considered:
+        listed = ", ".join(f"{k.split('/')[-1]} {v:g} {P.unit_of(k.split('/')[-1])}" for k, v in considered.items())
+        print("      (the intervals carry the measurement error of the participant's set-up, [fit.consider] of the\n"
+              f"      recipe: {listed}, by refits of at most {cfg.consider_iterations} iterations;\n"
+              "      they hold given the bench-calibrated device: see benchmarks/demo/README.md)")
+    else:
+        print("      (the intervals hold given everything the fit keeps fixed: the bench-calibrated device and the\n"
+              "      participant's measured set-up -- d0, strap positions, segment lengths, each measured to a few mm;\n"
+              "      what those errors move, the fitted values absorb; [fit.consider] in the recipe carries them\n"
+              "      into the intervals: see fit/README.md, \"Considered parameters\")")
 
     t0 = time.perf_counter()
     print(f"[3/3] compensation controller, {control_s:g} s against the simulated device (lock-step) ...", flush=True)

@@ -406,7 +406,7 @@ def levenberg_marquardt(pb: Problem, cfg: FitConfig, u: np.ndarray, r: np.ndarra
         st.u, st.r, cost = st.u + du, r_new, cost_new
         st.lam = max(st.lam / 3.0, 1e-9)
         st.history.append(cost)
-        st.converged = rel < cfg.tolerance or np.max(np.abs(du)) < 1e-8
+        st.converged = bool(rel < cfg.tolerance or np.max(np.abs(du)) < 1e-8)
         if final_jacobian or not (st.converged or it + 1 == iterations):
             st.r, st.J, st.r_t = pb.evaluate(st.u, "recipe")
         if on_step is not None:
