@@ -253,6 +253,39 @@ def test_optax_minimiser_finds_the_least_squares_solution():
     assert 0.5 * float(r @ r) < 0.5 * float(r0 @ r0)
 
 
+def test_levenberg_marquardt_guards_exploding_jacobians():
+    """The fit's loop (also the consider refits') on Rosenbrock's residuals, ``r = (10 (u1 - u0^2), 1 - u0)``.
+
+    With true Jacobians it reaches (1, 1) and stops by the tolerance (a Python bool: it goes into the
+    results' JSON).  With exact Jacobians that explode after the first (a stick-slip tangent, x 1e4)
+    the guard replaces them by central differences and reaches (1, 1) too; without the guard
+    (``fd_step = 0``) the same loop stalls.
+    """
+    class Rosenbrock:
+        def __init__(self, explode):
+            self.explode, self.jacobian_mode, self.calls = explode, "vmap", 0
+
+        def evaluate(self, u, jacobian=None):
+            r = np.array([10.0 * (u[1] - u[0] ** 2), 1.0 - u[0]])
+            J = np.array([[-20.0 * u[0], 10.0], [-1.0, 0.0]])
+            if jacobian == "recipe":
+                self.calls += 1
+                if self.explode and self.calls > 1:
+                    J = J * 1e4
+            return r, J, r[None]
+
+    u0 = np.array([-1.2, 1.0])
+    for explode, fd_step, reaches in ((False, 1e-2, True), (True, 1e-2, True), (True, 0.0, False)):
+        pb = Rosenbrock(explode)
+        cfg = fitting.FitConfig(tolerance=1e-12, fd_step=fd_step, max_step=0.0)
+        r0, J0, rt0 = pb.evaluate(u0, "recipe")
+        st = fitting.levenberg_marquardt(pb, cfg, u0, r0, J0, rt0, iterations=100)
+        print("explode", explode, "fd_step", fd_step, "u", st.u, "iterations", st.iterations, "fd", st.n_fd)
+        assert type(st.converged) is bool and st.history == sorted(st.history, reverse=True)
+        assert np.allclose(st.u, 1.0, atol=1e-4) == reaches
+        assert (st.n_fd > 0) == (explode and fd_step > 0)
+
+
 def test_fit_with_an_optax_optimiser(fit_sim, tmp_path):
     """``coexos-id fit`` with ``optimizer = "adam"``: the recipe is read, the steps lower the cost,
     the best point's residuals are reported and the recipe is recorded (4 Adam steps on the 1 s slice
