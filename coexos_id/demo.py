@@ -125,8 +125,8 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     considered = result.uncertainty.get("considered", {}).get("parameters", {})
     if considered:
         listed = ", ".join(f"{k.split('/')[-1]} {v:g} {P.unit_of(k.split('/')[-1])}" for k, v in considered.items())
-        print("      (the intervals carry the measurement error of the participant's set-up, [fit.consider] of the\n"
-              f"      recipe: {listed}, by refits of at most {cfg.consider_iterations} iterations;\n"
+        print("      (the intervals carry the measurement error of the participant's set-up, the recipe's\n"
+              f"      [fit.consider], by refits of at most {cfg.consider_iterations} iterations:\n      {listed};\n"
               "      they hold given the bench-calibrated device: see benchmarks/demo/README.md)")
     else:
         print("      (the intervals hold given everything the fit keeps fixed: the bench-calibrated device and the\n"

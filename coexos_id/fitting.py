@@ -299,6 +299,9 @@ def consider_shifts(pb: Problem, u: np.ndarray, cfg: FitConfig, converged: bool 
     if r0 is None or J0 is None:
         r0, J0, _ = pb.evaluate(u, "recipe")
     cost0 = 0.5 * float(r0 @ r0)
+    log.info("consider analysis: %s moved by +-1 sd, a refit of at most %d iterations each%s",
+             ", ".join(n for n, _ in cfg.consider), cfg.consider_iterations,
+             "" if converged else " (and one of the unshifted problem: the fit had not converged)")
     ref = u if converged else _refit(pb, u, r0, J0, cfg)
     plus, minus, labels, sds = [], [], [], []
     for name, sd in cfg.consider:
@@ -326,7 +329,7 @@ def _refit(pb: Problem, u: np.ndarray, r: np.ndarray, J: np.ndarray, cfg: FitCon
     """A Levenberg-Marquardt refit from ``u`` (residual ``r``, Jacobian ``J`` of a nearby problem): the
     fit's own loop (:func:`levenberg_marquardt`), at most ``cfg.consider_iterations`` iterations."""
     return levenberg_marquardt(pb, cfg, u, r, J, None, iterations=cfg.consider_iterations,
-                               final_jacobian=False).u
+                               final_jacobian=False, label="consider refit").u
 
 
 @dataclasses.dataclass
@@ -348,7 +351,7 @@ class LMState:
 
 def levenberg_marquardt(pb: Problem, cfg: FitConfig, u: np.ndarray, r: np.ndarray, J: np.ndarray, r_t, *,
                         iterations: int, lam: float | None = None, history: list | None = None,
-                        final_jacobian: bool = True, on_step=None) -> LMState:
+                        final_jacobian: bool = True, on_step=None, label: str = "") -> LMState:
     """The fit's Levenberg-Marquardt loop on ``pb``'s recipe objective, from ``u`` with ``r``, ``J``.
 
     Each iteration: steps ``F.lm_step(J, r, lam)`` clipped to ``cfg.max_step``, lambda x4 until the cost
@@ -358,8 +361,10 @@ def levenberg_marquardt(pb: Problem, cfg: FitConfig, u: np.ndarray, r: np.ndarra
     the exact Jacobian helps, it retries once with them.  Stops when no step lowers the cost
     (converged), the relative fall is below ``cfg.tolerance``, or after ``iterations``.
     ``final_jacobian = False``: the Jacobian at the end point is not computed (``J`` is the last one used).
-    ``on_step(state)`` after every accepted step (checkpoint, progress bar).
+    ``on_step(state)`` after every accepted step (checkpoint, progress bar); ``label`` prefixes the
+    log lines (a refit's are not the fit's).
     """
+    say = f"{label}: " if label else ""
     lam = cfg.lambda0 if lam is None else lam
     cost = 0.5 * float(r @ r)
     history = [cost] if not history else list(history)
@@ -373,7 +378,7 @@ def levenberg_marquardt(pb: Problem, cfg: FitConfig, u: np.ndarray, r: np.ndarra
             # Forward-mode tangents grow without bound where the stick-slip of a slider turns chaotic
             # (fit/README.md, "Uncertainty"): the exact derivative of that point is useless for a step,
             # and so is a linear model that predicted the last step badly.
-            log.info("iteration %d: %s; using central differences (step %.3g)", it + 1,
+            log.info("%siteration %d: %s; using central differences (step %.3g)", say, it + 1,
                      "the linear model predicted the last step badly" if use_fd and sane(st.J)
                      else "the exact Jacobian explodes (stick-slip)", cfg.fd_step)
             st.J = _fd_jacobian(pb, st.u)
@@ -392,12 +397,13 @@ def levenberg_marquardt(pb: Problem, cfg: FitConfig, u: np.ndarray, r: np.ndarra
                 st.lam *= 4.0
             if accepted or not guard or attempt == 1:
                 break
-            log.info("iteration %d: no step of the exact Jacobian helps; retrying with central differences", it + 1)
+            log.info("%siteration %d: no step of the exact Jacobian helps; retrying with central differences",
+                     say, it + 1)
             st.J = _fd_jacobian(pb, st.u)
             st.n_fd += 1
             st.lam = cfg.lambda0
         if not accepted:
-            log.info("no step lowers the cost any more (lambda %.3g): converged", st.lam)
+            log.info("%sno step lowers the cost any more (lambda %.3g): converged", say, st.lam)
             st.converged = True
             break
         predicted = cost - 0.5 * float(np.sum((st.r + st.J @ du) ** 2))
