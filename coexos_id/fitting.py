@@ -346,7 +346,6 @@ class LMState:
     iterations: int
     converged: bool
     n_fd: int
-    sane: object          # the test of a Jacobian against the first one's column norms (_jacobian_check)
 
 
 def levenberg_marquardt(pb: Problem, cfg: FitConfig, u: np.ndarray, r: np.ndarray, J: np.ndarray, r_t, *,
@@ -370,7 +369,7 @@ def levenberg_marquardt(pb: Problem, cfg: FitConfig, u: np.ndarray, r: np.ndarra
     history = [cost] if not history else list(history)
     guard = _guarded(pb, cfg)
     sane = _jacobian_check(J, cfg)
-    st = LMState(u, r, J, r_t, lam, history, 0, False, 0, sane)
+    st = LMState(u, r, J, r_t, lam, history, 0, False, 0)
     use_fd = False
     for it in range(iterations):
         st.iterations = it + 1
@@ -724,7 +723,7 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: P.Params | None = N
         st = levenberg_marquardt(pb, cfg, u, r, J, r_t, iterations=cfg.max_iterations - it0, lam=lam,
                                  history=history, on_step=on_step)
         u, r, J, r_t, lam, history = st.u, st.r, st.J, st.r_t, st.lam, st.history
-        converged, n_fd, sane = st.converged, st.n_fd, st.sane
+        converged, n_fd = st.converged, st.n_fd
         it, cost = it0 + st.iterations - 1, history[-1]
     bar(None, cost, lam)
 
