@@ -38,9 +38,11 @@ def _spec(args):
 
 
 def _sim_args(g) -> None:
-    g.add_argument("--participant", choices=("relaxed", "active"), default=None,
-                   help="simulated participant: relaxed (the device carries the arm) or active (moves along the "
-                        "task); default relaxed in passive mode, active otherwise")
+    from coexos_id.control.profile import PARTICIPANTS
+    g.add_argument("--participant", choices=PARTICIPANTS, default=None,
+                   help="simulated participant: relaxed (the device carries the arm), active (moves along the "
+                        "task, holding the humerus's orientation stiffly) or adapting (active, but stiff only about "
+                        "the task's elevation axis); default relaxed in passive mode, active otherwise")
     g.add_argument("--effort", type=float, default=1.0, metavar="F",
                    help="active participant's strength, fraction of their own arm's weight they carry (1)")
     g.add_argument("--fault", action="append", default=[], metavar="KIND@T[:ARG][/DUR]",

@@ -121,12 +121,18 @@ def test_lost_frames_trip_the_stale_feedback_watchdog(tmp_path, fast):
 
 
 def test_frames_late_beyond_the_cycle_are_stale(tmp_path, fast):
-    res = run(tmp_path, fast, faults=["delay@0.4:0.05/0.1"], duration=1.0, lockstep_wait_s=0.004)
-    assert res.run.events and res.run.events[0].fault is Fault.STALE
+    # the loop waits 8 ms per lock-step cycle for feedback, the frames come 50 ms late: more than the
+    # watchdog's cycles pass without any, from the delay on -- not before it (with a 4 ms wait a loaded
+    # machine could make the undelayed frames stale; a wait near 50 ms / (stale cycles + 1) never trips)
+    res = run(tmp_path, fast, faults=["delay@0.4:0.05/0.1"], duration=1.0, lockstep_wait_s=0.008)
+    assert res.run.events and res.run.events[0].fault is Fault.STALE, [e.line() for e in res.run.events]
+    assert res.run.events[0].cycle >= int(round(0.4 / fast.bus.period_s)) - 1
 
 
 def test_bus_off_and_send_errors_are_faults(tmp_path, fast):
-    res = run(tmp_path, fast, faults=["bus_off@0.4"], duration=1.0, lockstep_wait_s=0.002)
+    # after the bus-off no feedback comes: every later cycle waits lockstep_wait_s in vain, so the run
+    # ends soon after it (a 2 ms wait made the cycles before it stale on a loaded machine)
+    res = run(tmp_path, fast, faults=["bus_off@0.4"], duration=0.5, lockstep_wait_s=0.03)
     kinds = {e.fault for e in res.run.events}
     assert {Fault.SEND_ERROR, Fault.BUS_OFF} <= kinds, [e.line() for e in res.run.events]
     k = min(e.cycle for e in res.run.events)

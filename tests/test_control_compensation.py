@@ -242,3 +242,49 @@ def test_virtual_walls_push_back_near_the_position_limits(laws):
     assert np.abs(tau[[0, 1, 2, 4]]).max() == 0.0
     tau_out = law(0, q, np.array([0.0, 0.0, 0.0, +0.3, 0.0]), 1.0)        # leaving the wall: no damping against it
     assert tau_out[3] == pytest.approx(j.kp_nm_per_rad * 0.02)
+
+
+def test_adapting_participant_holds_the_task_axis_and_yields_off_it(plant_sim):
+    """The simulated volunteer's shoulder couple: ``active`` is equally stiff about every axis,
+    ``adapting`` (paper §5: participants adjust their posture to reduce constraint forces) as stiff
+    about the task's elevation axis and ``k_off_task`` about the others (gravity off: the couple is
+    the PD alone)."""
+    from coexos_id.control.simdevice import Participant
+    spec = protocol.experiment("IV", speed_deg_s=60.0, settle_s=0.2, hold_s=0.3)
+    parts = {kind: Participant(kind, plant_sim, spec) for kind in ("active", "adapting")}
+    m = plant_sim.mj
+    d = mujoco.MjData(m)
+    q_ref, _, _ = protocol.reference(spec, plant_sim.dt)
+    k = int(np.argmax(q_ref[:, 1]))                                   # top of the elevation
+    R_des = parts["active"].R_des[k]
+    n = parts["adapting"].task_axis
+    axial = R_des[:, 2]                                               # the humerus's long axis
+    assert abs(n @ axial) < 1e-9 and abs(np.linalg.norm(n) - 1.0) < 1e-12
+    sq = plant_sim.idx.shoulder_qpos
+    hum = m.body(names.HUMERUS).id
+    gravity = m.opt.gravity.copy()
+    m.opt.gravity[:] = 0.0
+    try:
+        for axis in (n, axial):
+            delta = 0.05
+            rot = np.empty(9)
+            mujoco.mju_axisAngle2Quat(quat := np.empty(4), axis, -delta)
+            mujoco.mju_quat2Mat(rot, quat)
+            d.qpos[:] = np.asarray(plant_sim.initial_qpos(q_ref[k]))
+            mujoco.mj_kinematics(m, d)
+            R_parent = d.xmat[m.body_parentid[hum]].reshape(3, 3)
+            R_q = R_parent.T @ rot.reshape(3, 3) @ R_des              # humerus rotated by -delta about axis
+            mujoco.mju_mat2Quat(qh := np.empty(4), R_q.ravel())
+            d.qpos[sq:sq + 4] = qh
+            mujoco.mj_kinematics(m, d)
+            for kind, part in parts.items():
+                part.start_step = None
+                part.start(0)
+                d.xfrc_applied[:] = 0.0
+                part.apply(m, d, k)
+                couple = d.xfrc_applied[hum, 3:] + d.xfrc_applied[m.body(names.FOREARM).id, 3:]
+                stiff = part.k_s if (kind == "active" or axis is n) else part.k_off
+                np.testing.assert_allclose(couple, stiff * math.sin(delta) * axis, atol=1e-3 * stiff * delta)
+    finally:
+        m.opt.gravity[:] = gravity
+    assert parts["adapting"].k_off < 0.2 * parts["adapting"].k_s

@@ -36,7 +36,7 @@ def test_default_profile_loads_with_the_drives_torque_scaling(profile):
 @pytest.mark.parametrize("old, new, message", [
     ("torque_limit_nm = 35.0", "torque_limt_nm = 35.0", r"\[joints.R2\] unknown key 'torque_limt_nm'"),
     ("torque_limit_nm = 35.0", "torque_limit_nm = 80.0", r"torque_limit_nm = 80 exceeds the rated output torque 48"),
-    ("position_max_rad = 2.20", "position_max_rad = 2.90", r"\[joints.R2\] position limits .* range \[0, 2.618\]"),
+    ("position_max_rad = 2.40", "position_max_rad = 2.90", r"\[joints.R2\] position limits .* range \[0, 2.618\]"),
     ("node_id = 3", "node_id = 2", r"node_id = 2 is used by another joint"),
     ("heartbeat_timeout_ms = 35", "heartbeat_timeout_ms = 15", r"heartbeat_timeout_ms = 15 must exceed twice"),
     ("sync_hz = 500", 'sync_hz = "fast"', r"\[bus\] sync_hz = 'fast' must be a number"),

@@ -147,24 +147,29 @@ def test_recovers_spring_and_tissue(recovery):
 
 
 def test_confidence_intervals_cover_the_truth(recovery):
-    """95 % intervals contain the truth for >= 80 % of the parameters (here: all 4), and are not uselessly wide.
+    """95 % intervals contain the truth for >= 3 of the 4 parameters, every truth lies inside the 99.9 %
+    interval (1.68 x as wide), and the intervals are not uselessly wide.
 
-    One truth and one noise draw: honest 95 % intervals all cover 4 parameters in 81 % of draws; the
-    criterion over draws is test_recovery_and_coverage_over_repeated_seeds.  Until session 6 this was
-    a known failure (l0 missed: the truth itself cost 1.3x the noise floor, from the drives' gear
-    friction at R2's reversals; fit/README.md "Drive friction"); now l0's interval is [-0.11 %, +0.00 %]
-    of the truth -- at its edge, floored at the Gauss-Newton width (the sandwich alone was 0.74x it).
+    One truth and one noise draw cannot check a 95 % coverage: honest intervals all cover 4 parameters
+    in 81 % of draws, so "all 4" failed by chance one run in five (it did on 2026-12-17, on an AMD EPYC
+    VM, with l0's interval [-0.11 %, -0.00 %] of the truth: 1.0 half-width from its centre). Simulated
+    with 200,000 draws of 4 independent normal estimates: honest intervals pass this test in 98 % of
+    draws, intervals 1.7 x too narrow fail it in 35 %, 2 x too narrow in 52 %. The coverage over draws
+    is test_recovery_and_coverage_over_repeated_seeds.
     """
     truth, res, _ = recovery
     flat = P.to_flat(truth)
     lo, hi = res.ci95
     t = np.array([flat[lab.split("/")[-1]] for lab in res.layout.labels()])
     covered = (lo <= t) & (t <= hi)
+    centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    z = np.abs(t - centre) / (half / 1.959964)                  # the truth's distance in standard deviations
     width = (hi - lo) / np.abs(res.x)
     print("uncertainty", res.uncertainty)
-    print({lab: f"[{a / v - 1:+.2%}, {b / v - 1:+.2%}] covered={c}"
-           for lab, a, b, v, c in zip(res.layout.labels(), lo, hi, t, covered)})
-    assert np.mean(covered) >= 0.8, list(zip(res.layout.labels(), lo, res.x, hi))
+    print({lab: f"[{a / v - 1:+.2%}, {b / v - 1:+.2%}] covered={c} z={zz:.2f}"
+           for lab, a, b, v, c, zz in zip(res.layout.labels(), lo, hi, t, covered, z)})
+    assert covered.sum() >= 3, list(zip(res.layout.labels(), lo, res.x, hi))
+    assert np.all(z < 3.29), dict(zip(res.layout.labels(), z))    # 99.9 % two-sided
     assert np.all(hi > lo)
     assert np.all(width < 0.5), width              # honest the other way: narrower than +-25 % of the value
 

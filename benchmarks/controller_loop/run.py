@@ -22,8 +22,12 @@ B. Compensation quality in simulation (lock-step, C-MuJoCo plant with the defaul
    passive      the device moves a relaxed arm: PD only against PD + feed-forward.
    Figures over the elevation cycle: mean |cuff force| (tissue, both cuffs), its radial part (across
    the segment) and axial part, mean |effective R2 torque| (the participant's load on R2: generalized
-   tissue force on R2, which is what the paper's loaded-minus-unloaded R2 torque measures), and the
-   humeral elevation reached.
+   tissue force on R2, which is what the paper's loaded-minus-unloaded R2 torque measures), the mean
+   P1/P2 spring force (which the cuffs must carry whatever R1-R5 do: P1/P2 are proximal to every
+   drive), and the humeral elevation reached.
+   Variants (unless --no-variants): the transparent runs with the ``adapting`` participant (stiff only
+   about the task's elevation axis), and with the P1/P2 springs a tenth as stiff (a design variant,
+   in the controller's model and in the plant).
 """
 
 from __future__ import annotations
@@ -133,19 +137,28 @@ def time_bus_loop(seconds: float, hz: float = 1000.0, bus_log: bool = True) -> d
 
 # ---------------------------------------------------------------------------- B
 
-def quality_run(mode: str, feedforward: bool, released: bool) -> dict:
-    from coexos_id import protocol
+def quality_run(mode: str, feedforward: bool, released: bool, participant: str | None = None,
+                p12_scale: float = 1.0) -> dict:
+    """``p12_scale``: the P1/P2 spring stiffness times this, in the controller's model and the plant
+    alike (a design variant of the device; 1 = the default parameters)."""
+    from coexos_id import params, protocol
     from coexos_id.control.profile import load_profile
     from coexos_id.control.session import SessionConfig, run_session
     spec = protocol.experiment("IV", released=released)
     prof = load_profile(real_bus=False)
-    participant = "active" if mode == "transparent" else "relaxed"
+    participant = participant or ("active" if mode == "transparent" else "relaxed")
+    p = params.default_params()
+    if p12_scale != 1.0:
+        k = p.device.sliders.stiffness_n_per_m
+        p = params.with_values(p, ["sliders.P1.stiffness_n_per_m", "sliders.P2.stiffness_n_per_m"],
+                               [float(k[0]) * p12_scale, float(k[1]) * p12_scale])
     # the active participant starts after the soft start; the run covers the whole task
     _, _, phase = protocol.reference(spec, prof.bus.period_s)
     duration = len(phase) * prof.bus.period_s + (prof.safety.soft_start_s + 1.0 if mode == "transparent" else 1.0)
     with tempfile.TemporaryDirectory() as tmp:
+        params_path = params.save(p, Path(tmp) / "params.json") if p12_scale != 1.0 else None
         t = time.time()
-        res = run_session(SessionConfig(params_path=None, mode=mode, profile_path=prof, sim=True, realtime=False,
+        res = run_session(SessionConfig(params_path=params_path, mode=mode, profile_path=prof, sim=True, realtime=False,
                                         spec=spec, participant=participant, feedforward=feedforward,
                                         duration_s=duration if mode == "transparent" else None,
                                         out_dir=Path(tmp) / "s", write_trial=False))
@@ -161,7 +174,11 @@ def quality_run(mode: str, feedforward: bool, released: bool) -> dict:
     radial = np.linalg.norm(F[:, :, :2], axis=2)
     axial = np.abs(F[:, :, 2])
     phi = np.degrees(h["phi_h"][sel])
-    return {"mode": mode, "feedforward": feedforward, "released": released, "wall_s": wall,
+    k12 = np.asarray(p.device.sliders.stiffness_n_per_m)[:2]
+    spring = np.linalg.norm(k12 * h["d"][sel][:, :2], axis=1)               # P1/P2 spring force [N]
+    return {"mode": mode, "participant": participant, "p12_n_per_m": k12.tolist(),
+            "feedforward": feedforward, "released": released, "wall_s": wall,
+            "p12_spring_n": float(spring.mean()),
             "samples": int(sel.sum()), "events": res.summary["safety_events"][:3],
             "force_n": mag.mean(axis=0).tolist(), "force_sum_n": float(mag.sum(axis=1).mean()),
             "radial_sum_n": float(radial.sum(axis=1).mean()), "axial_sum_n": float(axial.sum(axis=1).mean()),
@@ -179,6 +196,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quality", action="store_true")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    ap.add_argument("--no-variants", action="store_true",
+                    help="part B without the adapting participant and the softer P1/P2 springs (8 runs, not 12)")
     args = ap.parse_args(argv)
     both = not (args.timing or args.quality)
     from coexos_id import jaxsetup
@@ -206,25 +225,37 @@ def main(argv=None) -> int:
                   f"{r['skipped_ticks']} periods skipped" + (f"; faults {r['faults']}" if r["faults"] else ""))
     if args.quality or both:
         print("\nB. compensation quality, Experiment IV (lock-step simulation)")
-        runs = {}
-        for mode in ("transparent", "passive"):
-            for released in (False, True):
-                for ff in (False, True):
-                    r = quality_run(mode, ff, released)
-                    runs[(mode, released, ff)] = r
-                    print(f"  {mode:11s} {'released' if released else 'locked  '} {'compensated  ' if ff else 'uncompensated'}"
-                          f"  |F| {r['force_sum_n']:6.1f} N (radial {r['radial_sum_n']:5.1f}, axial {r['axial_sum_n']:5.1f})"
-                          f"  eff. R2 {r['effective_r2_nm']:5.2f} N*m  phi {r['phi_deg'][0]:.0f}-{r['phi_deg'][1]:.0f} deg"
-                          f"  [{r['wall_s']:.0f} s]" + (f"  events: {r['events']}" if r["events"] else ""))
-        out["B"] = [dict(v) for v in runs.values()]
-        print("\n  reduction against the uncompensated run with the passive joints locked:")
-        print(f"  {'':34s}{'|F|':>8}{'radial':>8}{'axial':>8}{'eff. R2':>9}")
-        for mode in ("transparent", "passive"):
-            base = runs[(mode, False, False)]
-            for released, ff, label in ((False, True, "locked, compensated"), (True, False, "released, uncompensated"),
-                                        (True, True, "released, compensated")):
-                r = runs[(mode, released, ff)]
-                print(f"  {mode + ' ' + label:34s}{_pct(r['force_sum_n'], base['force_sum_n']):7.1f}%"
+        # (label, mode, participant, P1/P2 scale, released, compensated); each group's first row is its baseline
+        groups = [[(f"{mode} {'released' if rel else 'locked'} {'compensated' if ff else 'uncompensated'}",
+                    mode, None, 1.0, rel, ff) for rel in (False, True) for ff in (False, True)]
+                  for mode in ("transparent", "passive")]
+        if not args.no_variants:
+            groups.append([("transparent, adapting participant, locked uncompensated", "transparent", "adapting", 1.0, False, False),
+                           ("transparent, adapting participant, released compensated", "transparent", "adapting", 1.0, True, True)])
+            groups.append([("transparent locked uncompensated (as above)", "transparent", None, 1.0, False, False),
+                           ("transparent, P1/P2 springs x0.1, released uncompensated", "transparent", None, 0.1, True, False),
+                           ("transparent, P1/P2 springs x0.1, released compensated", "transparent", None, 0.1, True, True)])
+        done, out["B"], table = {}, [], []
+        for group in groups:
+            rows = []
+            for label, mode, part, scale, released, ff in group:
+                key = (mode, part, scale if released else 1.0, released, ff)   # locked: P1/P2 do not move
+                if key not in done:
+                    done[key] = quality_run(mode, ff, released, participant=part, p12_scale=scale)
+                    out["B"].append(dict(done[key], label=label))
+                r = done[key]
+                rows.append((label, r))
+                print(f"  {label:58s} |F| {r['force_sum_n']:6.1f} N (radial {r['radial_sum_n']:5.1f}, axial "
+                      f"{r['axial_sum_n']:5.1f}; P1/P2 springs {r['p12_spring_n']:5.1f})  eff. R2 "
+                      f"{r['effective_r2_nm']:5.2f} N*m  phi {r['phi_deg'][0]:.0f}-{r['phi_deg'][1]:.0f} deg"
+                      f"  [{r['wall_s']:.0f} s]" + (f"  events: {r['events']}" if r["events"] else ""))
+            table.append(rows)
+        print("\n  reduction against the group's uncompensated run with the passive joints locked (its first row):")
+        print(f"  {'':58s}{'|F|':>8}{'radial':>8}{'axial':>8}{'eff. R2':>9}")
+        for rows in table:
+            base = rows[0][1]
+            for label, r in rows[1:]:
+                print(f"  {label:58s}{_pct(r['force_sum_n'], base['force_sum_n']):7.1f}%"
                       f"{_pct(r['radial_sum_n'], base['radial_sum_n']):7.1f}%{_pct(r['axial_sum_n'], base['axial_sum_n']):7.1f}%"
                       f"{_pct(r['effective_r2_nm'], base['effective_r2_nm']):8.1f}%")
     out["load_average_end"] = os.getloadavg()

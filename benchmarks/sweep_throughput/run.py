@@ -23,6 +23,7 @@ Usage::
     python benchmarks/sweep_throughput/run.py --batches 1 16 64 --seconds 0.2 --scaling-batch 16
     python benchmarks/sweep_throughput/run.py --host-devices 4 ...   # CPU: split the host into 4 devices
     python benchmarks/sweep_throughput/run.py --skip-c --devices 1 2 4 8 --scaling-batch 4096   # issue 8
+    python benchmarks/sweep_throughput/run.py --skip-mjx --batches 4096 16384 --devices      # the C peer only
 
 Needs only the project's dependencies (JAX with CUDA on a GPU machine).
 """
@@ -92,6 +93,7 @@ def main() -> None:
     ap.add_argument("--x64", action="store_true", help="float64 (default float32, as sweeps run)")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls per batch (the best is reported)")
     ap.add_argument("--skip-c", action="store_true", help="skip the mujoco.rollout peer")
+    ap.add_argument("--skip-mjx", action="store_true", help="skip the MJX batches (run only the C peer)")
     ap.add_argument("--c-threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--devices", type=int, nargs="*", default=None,
                     help="device counts for the scaling table (default 1, 2, 4, ... up to all; none: skip)")
@@ -159,7 +161,7 @@ def main() -> None:
     # --- MJX sweep program on all devices --------------------------------------------------
     rows = []
     steps_per_sample = None
-    for b in sorted(args.batches):
+    for b in ([] if args.skip_mjx else sorted(args.batches)):
         try:
             cfg, problem, ex, t_compile = executor(b, devices)
         except sweep.SweepConfigError as e:
@@ -184,6 +186,7 @@ def main() -> None:
         sim = experiments.simulator("right", "male", args.substeps)
         m = sim.mj
         n_steps = steps_per_sample or int(round(args.seconds / sim.dt)) // args.substeps * args.substeps
+        steps_per_sample = steps_per_sample or n_steps          # --skip-mjx: for the printed header
         d = mujoco.MjData(m)
         q0, _, _ = protocol.reference(protocol.experiment("III"), sim.dt)
         d.qpos[:] = np.asarray(sim.initial_qpos(q0[0]))

@@ -23,6 +23,8 @@ from coexos_id import names
 CONTROLLER_DIR = Path(__file__).resolve().parent.parent.parent / "controller"
 DEFAULT_PROFILE = CONTROLLER_DIR / "coexos.toml"
 MODES = ("passive", "transparent", "assist", "resistance")
+# The simulated device's participants (simdevice.Participant; simulation only).
+PARTICIPANTS = ("relaxed", "active", "adapting")
 # Software position limits may reach this far beyond a joint range of the MJCF: the device rests on
 # mechanical end stops (R2 = 0 with the arm hanging), and resting there must not be a fault.
 END_STOP_MARGIN_RAD = 0.1

@@ -21,6 +21,10 @@ Participant
     muscles (pure couples on the humerus/forearm, MuJoCo ``xfrc_applied``) compensate ``effort``
     of the arm's own weight and track the task's humeral orientation with a PD, starting when
     every drive is enabled -- the healthy volunteer of the paper moving with the device.
+    ``active`` holds all three axes of the humeral orientation equally stiffly; ``adapting`` is the
+    same volunteer who, as the paper's did (§5: "participants adjusted their posture to fit and
+    reduce constraint forces"), holds only the task's elevation stiffly and yields to the device in
+    the other two axes (plane of elevation and axial rotation, ``k_off_task_nm_per_rad``).
 
 Faults (``FaultSpec``, ``--fault KIND@T[:ARG][/DURATION]``, T in seconds of SYNC time)
     ``frame_loss@T:P`` drop each frame the device sends or receives with probability P;
@@ -52,7 +56,7 @@ from coexos_id import names
 from coexos_id.control import cia402
 from coexos_id.control.compensation import _np_tree, TissueArrays
 from coexos_id.forcelaws import tissue_wrench
-from coexos_id.control.profile import DeviceProfile
+from coexos_id.control.profile import PARTICIPANTS, DeviceProfile
 
 log = logging.getLogger(__name__)
 
@@ -236,11 +240,12 @@ class Participant:
 
     def __init__(self, kind: str, sim, spec, *, effort: float = 1.0, k_shoulder_nm_per_rad: float = 100.0,
                  d_shoulder_nm_s_per_rad: float = 10.0, k_elbow_nm_per_rad: float = 30.0,
-                 d_elbow_nm_s_per_rad: float = 3.0):
-        if kind not in ("relaxed", "active"):
-            raise ValueError(f"participant must be 'relaxed' or 'active', got {kind!r}")
+                 d_elbow_nm_s_per_rad: float = 3.0, k_off_task_nm_per_rad: float = 10.0):
+        if kind not in PARTICIPANTS:
+            raise ValueError(f"participant must be one of {PARTICIPANTS}, got {kind!r}")
         self.kind, self.effort = kind, float(effort)
         self.k_s, self.d_s, self.k_e, self.d_e = k_shoulder_nm_per_rad, d_shoulder_nm_s_per_rad, k_elbow_nm_per_rad, d_elbow_nm_s_per_rad
+        self.k_off = k_shoulder_nm_per_rad if kind == "active" else k_off_task_nm_per_rad
         self.start_step: int | None = None
         if kind == "relaxed":
             return
@@ -253,6 +258,11 @@ class Participant:
         for k, qk in enumerate(quat):
             mujoco.mju_quat2Mat(self.R_des[k], qk)
         self.R_des = self.R_des.reshape(-1, 3, 3)
+        # the task's elevation axis: normal to the plane swept by the humerus's long axis (body z)
+        axes = self.R_des[:, :, 2]
+        far = int(np.argmax(np.arccos(np.clip(axes @ axes[0], -1.0, 1.0))))
+        n = np.cross(axes[0], axes[far])
+        self.task_axis = n / np.linalg.norm(n) if np.linalg.norm(n) > 1e-9 else np.zeros(3)
         self.elbow_ref = q_ref[:, 3]
         m = sim.mj
         self.b_hum, self.b_fa, self.b_hand = (m.body(n).id for n in (names.HUMERUS, names.FOREARM, names.HAND))
@@ -289,7 +299,8 @@ class Participant:
         E = self.R_des[k] @ R_h.T
         err = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, self.b_hum, self._vel, 0)
-        tau_s = self.effort * tau_g + self.effort * self.k_s * err
+        on_task = (err @ self.task_axis) * self.task_axis
+        tau_s = self.effort * (tau_g + self.k_s * on_task + self.k_off * (err - on_task))
         # elbow: about the hinge only (the rest is carried by the joint)
         elbow = d.xpos[self.b_fa]
         axis_e = d.xmat[self.b_fa].reshape(3, 3) @ m.jnt_axis[self.j_el]
