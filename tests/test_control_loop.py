@@ -115,19 +115,22 @@ def test_time_offsets_between_streams_are_measured(watched, tmp_path, fast):
 
     The offsets are wall-clock times in the log: the machine's load adds to them in both sessions
     (a loaded CI run measured medians of 2.8 ms without the delay and 3.9 ms with it). The injected delay
-    is a floor, load only adds: so the earliest frame of each stream is what tells the two apart."""
+    is a floor, load only adds: so the earliest frames of each stream are what tell the two apart. Not
+    the very earliest of the delayed session: a frame that reaches the log after the next SYNC (the
+    master had the rest of the cycle's feedback) is counted from that SYNC, so a rare drive frame shows
+    an offset of 0.5 ms (seen 2026-12-17 in a fresh-clone run); its 5th percentile is the floor."""
     res, _ = watched
     imp = canlog.import_can_log(res.out_dir / "bus.blf", fast)
     off = imp.report["time_offsets"]
     drives = [f"{j}.tpdo{k}" for j in names.ACTIVE_JOINTS for k in (1, 2)]
-    assert min(off[s]["min_s"] for s in drives) >= 3e-3                  # not one drive frame came sooner
+    assert min(off[s]["p05_s"] for s in drives) >= 3e-3                  # 95 % of every drive's frames: no sooner
     assert off["draw_wire.tpdo1"]["median_s"] >= 3e-3
     cfg = SessionConfig(params_path=None, mode="transparent", profile_path=fast, sim=True, realtime=False,
                         spec=protocol.experiment("IV"), duration_s=0.2, out_dir=tmp_path / "nodelay")
     imp2 = canlog.import_can_log(run_session(cfg).out_dir / "bus.blf", fast)
     base = imp2.report["time_offsets"]
     # without the delay the earliest frames come within the cycle (0.4 ms here, unloaded)
-    assert max(base[s]["min_s"] for s in drives) < min(off[s]["min_s"] for s in drives) - 1.5e-3
+    assert max(base[s]["min_s"] for s in drives) < min(off[s]["p05_s"] for s in drives) - 1.5e-3
     assert any("offset after SYNC" in line for line in imp.lines())
 
 

@@ -46,7 +46,7 @@ class CanImport:
         out = [f"{r['samples']} samples at {r['sample_rate_hz']:.1f} Hz ({r['duration_s']:.2f} s), "
                f"SYNC period jitter {r['sync_jitter_us']:.1f} us rms"]
         for name, s in r["time_offsets"].items():
-            out.append(f"  {name:<16} offset after SYNC: min {s['min_s'] * 1e6:8.1f} us, median "
+            out.append(f"  {name:<16} offset after SYNC: min {s['min_s'] * 1e6:8.1f} us, p5 {s['p05_s'] * 1e6:8.1f} us, median "
                        f"{s['median_s'] * 1e6:8.1f} us, p95 "
                        f"{s['p95_s'] * 1e6:8.1f} us, max {s['max_s'] * 1e6:8.1f} us ({s['frames']} frames)")
         for key in ("interpolated", "emcy", "error_frames", "unknown_frames", "duplicates"):
@@ -77,9 +77,10 @@ def read_log(path: str | Path):
 def _stat(x) -> dict:
     x = np.asarray(x, float)
     if not len(x):
-        return {"min_s": math.nan, "median_s": math.nan, "p95_s": math.nan, "max_s": math.nan, "frames": 0}
-    return {"min_s": float(x.min()), "median_s": float(np.median(x)), "p95_s": float(np.percentile(x, 95)),
-            "max_s": float(x.max()), "frames": int(len(x))}
+        return {"min_s": math.nan, "p05_s": math.nan, "median_s": math.nan, "p95_s": math.nan, "max_s": math.nan,
+                "frames": 0}
+    return {"min_s": float(x.min()), "p05_s": float(np.percentile(x, 5)), "median_s": float(np.median(x)),
+            "p95_s": float(np.percentile(x, 95)), "max_s": float(x.max()), "frames": int(len(x))}
 
 
 def decode(messages, profile: DeviceProfile, *, source: str = "log") -> dict:
