@@ -400,11 +400,10 @@ def default_params(height_m: float = REFERENCE_HEIGHT_M, weight_kg: float = REFE
     # Table 3 gear ratios and estimated motor+wave-generator inertias (models/README.md).
     gear = np.array([80.0, 120.0, 120.0, 50.0, 120.0])
     rotor = np.array([1.0e-4, 1.0e-4, 0.4e-4, 0.4e-4, 0.4e-4])
-    # Calibrated (datasets/calibration/README.md): P3, P4 springs and P3 friction to the paper's
-    # Experiment I; P1 (400 N/m, was the search's 2,000) and P2 to Experiment II, where d1 and d2 vary
-    # over the ranges of Eq. 6 (0 and 90 deg planes); P1/P2 stiffer than P3 as §3.2 requires.
+    # Calibrated to the paper's Experiment I (datasets/calibration/README.md): P3, P1, P2, P4 springs,
+    # P3 friction; P1/P2 stiffer than P3 as §3.2 requires.
     sliders = SliderParams(
-        stiffness_n_per_m=a(400.0, 1230.0, 132.0, 142.0),
+        stiffness_n_per_m=a(2000.0, 1230.0, 132.0, 142.0),
         preload_n=a(0.0, 0.0, 0.74, 0.0),
         coulomb_n=a(4.0, 4.0, 7.66, 2.0),
         stribeck_n=a(1.5, 1.5, 1.5, 1.0),

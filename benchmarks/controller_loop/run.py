@@ -26,8 +26,8 @@ B. Compensation quality in simulation (lock-step, C-MuJoCo plant with the defaul
    P1/P2 spring force (which the cuffs must carry whatever R1-R5 do: P1/P2 are proximal to every
    drive), and the humeral elevation reached.
    Variants (unless --no-variants): the transparent runs with the ``adapting`` participant (stiff only
-   about the task's elevation axis), and with softer P1/P2 springs (SOFT_P12_N_PER_M, a design
-   variant, in the controller's model and in the plant).
+   about the task's elevation axis), and with the P1/P2 springs a tenth as stiff (a design variant,
+   in the controller's model and in the plant).
 """
 
 from __future__ import annotations
@@ -138,9 +138,9 @@ def time_bus_loop(seconds: float, hz: float = 1000.0, bus_log: bool = True) -> d
 # ---------------------------------------------------------------------------- B
 
 def quality_run(mode: str, feedforward: bool, released: bool, participant: str | None = None,
-                p12_n_per_m: tuple[float, float] | None = None) -> dict:
-    """``p12_n_per_m``: the P1/P2 spring stiffness, in the controller's model and the plant alike (a
-    design variant of the device; None = the default parameters)."""
+                p12_scale: float = 1.0) -> dict:
+    """``p12_scale``: the P1/P2 spring stiffness times this, in the controller's model and the plant
+    alike (a design variant of the device; 1 = the default parameters)."""
     from coexos_id import params, protocol
     from coexos_id.control.profile import load_profile
     from coexos_id.control.session import SessionConfig, run_session
@@ -148,14 +148,15 @@ def quality_run(mode: str, feedforward: bool, released: bool, participant: str |
     prof = load_profile(real_bus=False)
     participant = participant or ("active" if mode == "transparent" else "relaxed")
     p = params.default_params()
-    if p12_n_per_m is not None:
+    if p12_scale != 1.0:
+        k = p.device.sliders.stiffness_n_per_m
         p = params.with_values(p, ["sliders.P1.stiffness_n_per_m", "sliders.P2.stiffness_n_per_m"],
-                               [float(x) for x in p12_n_per_m])
+                               [float(k[0]) * p12_scale, float(k[1]) * p12_scale])
     # the active participant starts after the soft start; the run covers the whole task
     _, _, phase = protocol.reference(spec, prof.bus.period_s)
     duration = len(phase) * prof.bus.period_s + (prof.safety.soft_start_s + 1.0 if mode == "transparent" else 1.0)
     with tempfile.TemporaryDirectory() as tmp:
-        params_path = params.save(p, Path(tmp) / "params.json") if p12_n_per_m is not None else None
+        params_path = params.save(p, Path(tmp) / "params.json") if p12_scale != 1.0 else None
         t = time.time()
         res = run_session(SessionConfig(params_path=params_path, mode=mode, profile_path=prof, sim=True, realtime=False,
                                         spec=spec, participant=participant, feedforward=feedforward,
@@ -183,10 +184,6 @@ def quality_run(mode: str, feedforward: bool, released: bool, participant: str |
             "radial_sum_n": float(radial.sum(axis=1).mean()), "axial_sum_n": float(axial.sum(axis=1).mean()),
             "effective_r2_nm": float(np.abs(h["interaction"][sel, 1]).mean()),
             "phi_deg": [float(phi.min()), float(phi.max())]}
-
-
-# The design variant of part B: P1/P2 springs softer than the defaults (400 / 1,230 N/m)
-SOFT_P12_N_PER_M = (200.0, 123.0)
 
 
 def _pct(new, old):
@@ -228,24 +225,23 @@ def main(argv=None) -> int:
                   f"{r['skipped_ticks']} periods skipped" + (f"; faults {r['faults']}" if r["faults"] else ""))
     if args.quality or both:
         print("\nB. compensation quality, Experiment IV (lock-step simulation)")
-        # (label, mode, participant, P1/P2 stiffness, released, compensated); each group's first row is its baseline
+        # (label, mode, participant, P1/P2 scale, released, compensated); each group's first row is its baseline
         groups = [[(f"{mode} {'released' if rel else 'locked'} {'compensated' if ff else 'uncompensated'}",
-                    mode, None, None, rel, ff) for rel in (False, True) for ff in (False, True)]
+                    mode, None, 1.0, rel, ff) for rel in (False, True) for ff in (False, True)]
                   for mode in ("transparent", "passive")]
         if not args.no_variants:
-            soft = SOFT_P12_N_PER_M
-            groups.append([("transparent, adapting participant, locked uncompensated", "transparent", "adapting", None, False, False),
-                           ("transparent, adapting participant, released compensated", "transparent", "adapting", None, True, True)])
-            groups.append([("transparent locked uncompensated (as above)", "transparent", None, None, False, False),
-                           (f"transparent, P1/P2 {soft[0]:g}/{soft[1]:g} N/m, released uncompensated", "transparent", None, soft, True, False),
-                           (f"transparent, P1/P2 {soft[0]:g}/{soft[1]:g} N/m, released compensated", "transparent", None, soft, True, True)])
+            groups.append([("transparent, adapting participant, locked uncompensated", "transparent", "adapting", 1.0, False, False),
+                           ("transparent, adapting participant, released compensated", "transparent", "adapting", 1.0, True, True)])
+            groups.append([("transparent locked uncompensated (as above)", "transparent", None, 1.0, False, False),
+                           ("transparent, P1/P2 springs x0.1, released uncompensated", "transparent", None, 0.1, True, False),
+                           ("transparent, P1/P2 springs x0.1, released compensated", "transparent", None, 0.1, True, True)])
         done, out["B"], table = {}, [], []
         for group in groups:
             rows = []
-            for label, mode, part, k12, released, ff in group:
-                key = (mode, part, k12 if released else None, released, ff)   # locked: P1/P2 do not move
+            for label, mode, part, scale, released, ff in group:
+                key = (mode, part, scale if released else 1.0, released, ff)   # locked: P1/P2 do not move
                 if key not in done:
-                    done[key] = quality_run(mode, ff, released, participant=part, p12_n_per_m=k12 if released else None)
+                    done[key] = quality_run(mode, ff, released, participant=part, p12_scale=scale)
                     out["B"].append(dict(done[key], label=label))
                 r = done[key]
                 rows.append((label, r))
