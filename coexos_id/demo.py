@@ -41,7 +41,7 @@ def truth_of(pid: str, path: Path = TRUTH) -> dict[str, float]:
 
 def compare(result, truth: dict[str, float], start: dict[str, float] | None = None) -> list[dict]:
     """One row per fitted entry: start, fitted, 95 % interval, truth and whether the interval holds it."""
-    from coexos_id import params as P
+    from coexos_id.model import params as P
     lo, hi = result.ci95
     rows = []
     for j, lab in enumerate(result.layout.labels()):
@@ -77,8 +77,11 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=True)
     import logging
-    from coexos_id import datasets, fitting, kinematics
-    from coexos_id import params as P
+
+    from coexos_id.data import datasets
+    from coexos_id.identify import run as fitting
+    from coexos_id.model import kinematics
+    from coexos_id.model import params as P
     logging.basicConfig(level=logging.WARNING, format="      %(message)s")
     logging.getLogger("coexos_id").setLevel(logging.INFO)      # the fit's iterations, not the bus chatter
     stages["start-up (imports)"] = time.perf_counter() - t_start

@@ -24,7 +24,7 @@
 #    Experiment IV (Fig. 17) — against the bundled dataset, which the calibrated model generated
 #    (the first is reproduced, the second is not: see section 3).
 #
-# Everything here comes from `coexos_id.kinematics` (pure `jax.numpy`, degrees and millimetres
+# Everything here comes from `coexos_id.model.kinematics` (pure `jax.numpy`, degrees and millimetres
 # because that is how the paper states its regressions) and the bundled data; no simulation runs
 # unless `COEXOS_NOTEBOOK_SIZE=full` (the default), where one Experiment-I rollout of the MJX model
 # at the default parameters is added.
@@ -46,7 +46,10 @@ import numpy as np
 from coexos_id import jaxsetup
 
 jaxsetup.configure(x64=True)
-from coexos_id import datasets, experiments, kinematics, protocol  # noqa: E402
+from coexos_id.data import datasets  # noqa: E402
+from coexos_id.experiments import protocol  # noqa: E402
+from coexos_id.experiments import simulate as experiments  # noqa: E402
+from coexos_id.model import kinematics  # noqa: E402
 
 ROOT = Path(os.environ.get("COEXOS_ROOT", Path.cwd()))
 while not (ROOT / "datasets" / "bundled").is_dir() and ROOT != ROOT.parent:   # run from notebooks/ or the root
@@ -217,7 +220,8 @@ print("effective R2 torque drop when released: "
 
 # %%
 if SIZE == "full":
-    from coexos_id import experiments, params
+    from coexos_id.experiments import simulate as experiments
+    from coexos_id.model import params
     spec = protocol.experiment("I", plane_deg=90.0)
     sim, traj, phase = experiments.simulate(spec, params.default_params())
     summary = experiments.summarize(sim, traj, phase)

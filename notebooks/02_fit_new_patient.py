@@ -24,7 +24,7 @@
 #     --prior datasets/bundled/bench_calibration.json --out out/fits/P01
 # ```
 #
-# Here the same through the API (`coexos_id.fitting`): `FitConfig`, `raw_trials_from_dataset`,
+# Here the same through the API (`coexos_id.identify.run`): `FitConfig`, `raw_trials_from_dataset`,
 # `run_fit(..., prior=, prior_std=, participant_only=True)`, `write_results`.
 #
 # The prior, `datasets/bundled/bench_calibration.json`, is the bench calibration of the bundled
@@ -55,8 +55,13 @@ import numpy as np
 from coexos_id import jaxsetup
 
 jaxsetup.configure(x64=True)
-from coexos_id import datasets, demo, experiments, fitting, protocol, report  # noqa: E402
-from coexos_id import params as P  # noqa: E402
+from coexos_id import demo  # noqa: E402
+from coexos_id.data import datasets  # noqa: E402
+from coexos_id.experiments import protocol  # noqa: E402
+from coexos_id.experiments import simulate as experiments  # noqa: E402
+from coexos_id.identify import report  # noqa: E402
+from coexos_id.identify import run as fitting  # noqa: E402
+from coexos_id.model import params as P  # noqa: E402
 
 ROOT = Path(os.environ.get("COEXOS_ROOT", Path.cwd()))
 while not (ROOT / "datasets" / "bundled").is_dir() and ROOT != ROOT.parent:
@@ -94,9 +99,9 @@ for n in ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m"):
 truth_doc = json.loads((ROOT / "datasets" / "bundled" / "truth.json").read_text())
 p01_truth = {n: e["value"] for n, e in truth_doc["participants"]["P01"]["parameters"].items()}
 if SIZE == "small":
-    from coexos_id.physics import default_sim_config
-    from coexos_id.reference import rollout_c
-    from coexos_id.sim import Simulator
+    from coexos_id.physics.forces import default_sim_config
+    from coexos_id.physics.reference import rollout_c
+    from coexos_id.physics.sim import Simulator
 
     FITTED = ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m")
     cfg = fitting.FitConfig(participant=FITTED, fit_offsets=False, max_iterations=4, timestep_s=0.001,

@@ -15,9 +15,9 @@
 # # 03 — A parameter sweep with sensitivity plots
 #
 # A sweep is a TOML file (`fit/sweeps/*.toml`): parameters with ranges or lists, a design (grid,
-# Latin hypercube, Sobol), the experiments and the metrics. `coexos_id.sweep` simulates every
+# Latin hypercube, Sobol), the experiments and the metrics. `coexos_id.sweep.run` simulates every
 # sample with one jit + vmap program per chunk (sharded over every local device), writes one
-# Parquet table of parameters and metrics, and can resume after a kill; `coexos_id.sweep_plot`
+# Parquet table of parameters and metrics, and can resume after a kill; `coexos_id.sweep.plots`
 # (what `coexos-id plot-sweep` calls) draws the sensitivities: Spearman rank correlations,
 # metric-against-parameter scatter plots and pairwise heat maps.
 #
@@ -42,7 +42,8 @@ import numpy as np
 from coexos_id import jaxsetup
 
 jaxsetup.configure(x64=True)
-from coexos_id import sweep, sweep_plot  # noqa: E402
+from coexos_id.sweep import plots as sweep_plot  # noqa: E402
+from coexos_id.sweep import run as sweep  # noqa: E402
 
 ROOT = Path(os.environ.get("COEXOS_ROOT", Path.cwd()))
 while not (ROOT / "fit" / "sweeps").is_dir() and ROOT != ROOT.parent:

@@ -43,11 +43,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from coexos_id import names, protocol
 from coexos_id.control import cia402
 from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
 from coexos_id.control.session import SessionConfig, run_session
 from coexos_id.control.simdevice import FaultSpec
+from coexos_id.experiments import protocol
+from coexos_id.model import names
 
 ROOT = Path(os.environ.get("COEXOS_ROOT", Path.cwd()))
 while not (ROOT / "controller").is_dir() and ROOT != ROOT.parent:

@@ -23,9 +23,10 @@ jaxsetup.configure(x64=True)
 # Strict rank promotion cannot be global: MJX itself broadcasts implicitly.
 # Our own maths is checked under it in test_physics.py.
 
-from coexos_id import params as params_lib  # noqa: E402
-from coexos_id import physics, protocol  # noqa: E402
-from coexos_id.sim import Simulator  # noqa: E402
+from coexos_id.experiments import protocol  # noqa: E402
+from coexos_id.model import params as params_lib  # noqa: E402
+from coexos_id.physics import forces as physics  # noqa: E402
+from coexos_id.physics.sim import Simulator  # noqa: E402
 
 SUBSTEPS = 5
 

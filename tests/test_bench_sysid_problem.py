@@ -9,7 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from coexos_id import names, physics
+from coexos_id.model import names
+from coexos_id.physics import forces as physics
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks" / "fit_vs_mujoco_sysid"))
 import problem as PB  # noqa: E402
@@ -76,7 +77,13 @@ def test_sensor_rows_are_slider_positions_at_step_start(truth_model, trials):
 def test_sysid_objective_is_the_weighted_one(truth_model, trials, specs):
     """mujoco.sysid's residual at any x = (measured - C prediction) * channel_weights: both tools fit one objective."""
     pytest.importorskip("absl")
-    from mujoco.sysid._src import model_modifier, parameter, residual, timeseries, trajectory
+    from mujoco.sysid._src import (
+        model_modifier,
+        parameter,
+        residual,
+        timeseries,
+        trajectory,
+    )
 
     x0 = np.array([p.initial for p in specs])
     pd = parameter.ParameterDict()

@@ -4,9 +4,10 @@ import jax
 import numpy as np
 import pytest
 
-from coexos_id import experiments, protocol
-from coexos_id.physics import default_sim_config
-from coexos_id.sim import Simulator
+from coexos_id.experiments import protocol
+from coexos_id.experiments import simulate as experiments
+from coexos_id.physics.forces import default_sim_config
+from coexos_id.physics.sim import Simulator
 
 
 @pytest.fixture(scope="module")

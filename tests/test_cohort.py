@@ -14,7 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coexos_id import cli, cohort, datasets, datasets_align, params, sensors, trialio
+from coexos_id.cli import main as cli
+from coexos_id.data import align as datasets_align
+from coexos_id.data import cohort, datasets, trialio
+from coexos_id.experiments import sensors
+from coexos_id.model import params
 
 BUNDLED = Path(__file__).resolve().parent.parent / "datasets" / "bundled"
 SHORT = dict(protocol=(cohort.TrialPlan("I_p90", "I", plane_deg=90.0),

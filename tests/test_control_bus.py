@@ -12,13 +12,13 @@ import can
 import numpy as np
 import pytest
 
-from coexos_id import protocol
 from coexos_id.control import cia402
 from coexos_id.control.loop import Phase
 from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
 from coexos_id.control.safety import Fault
 from coexos_id.control.session import SessionConfig, run_session
 from coexos_id.control.simdevice import FaultSpec
+from coexos_id.experiments import protocol
 
 SPEC = protocol.experiment("IV", plane_deg=90.0)
 T_FAULT = 0.4                     # s of SYNC time: the drives are enabled from ~0.22 s with FAST
@@ -164,7 +164,7 @@ def test_start_refused_when_the_sensors_disagree_with_the_model(tmp_path, fast):
     """The plant's participant has a much heavier forearm than the parameter file says (the wrong
     participant's file): at rest the R4 torque sensor reads more than the model; the drives are
     never enabled.  With the right file the same start passes."""
-    from coexos_id import params as P
+    from coexos_id.model import params as P
     fast = dataclasses.replace(fast, safety=dataclasses.replace(fast.safety, rest_check_s=0.5))  # the arm settles
     flat = P.to_flat(P.default_params())
     flat["arm.forearm_mass_kg"] += 2.8

@@ -10,12 +10,16 @@ import mujoco
 import numpy as np
 import pytest
 
-from coexos_id import forcelaws, kinematics, model, names, physics, protocol
 from coexos_id.control import compensation as comp_lib
 from coexos_id.control.compensation import Compensator
-from coexos_id.params import HYSTERESIS_THRESHOLDS_M
-from coexos_id.reference import ReferenceSimulator
-from coexos_id.sim import Simulator
+from coexos_id.experiments import protocol
+from coexos_id.model import build as model
+from coexos_id.model import kinematics, names
+from coexos_id.model.params import HYSTERESIS_THRESHOLDS_M
+from coexos_id.physics import forcelaws
+from coexos_id.physics import forces as physics
+from coexos_id.physics.reference import ReferenceSimulator
+from coexos_id.physics.sim import Simulator
 
 
 def test_play_update_in_numpy_equals_jax():

@@ -9,11 +9,14 @@ import can
 import numpy as np
 import pytest
 
-from coexos_id import cli, names, protocol, trialio
+from coexos_id.cli import main as cli
 from coexos_id.control import canlog, cia402
 from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
 from coexos_id.control.session import SessionConfig, run_session
 from coexos_id.control.simdevice import FaultSpec
+from coexos_id.data import trialio
+from coexos_id.experiments import protocol
+from coexos_id.model import names
 
 SPEC = protocol.experiment("IV", released=True, speed_deg_s=40.0, settle_s=0.1, hold_s=0.1, phi_peak_deg=110.0)
 

@@ -4,10 +4,16 @@ import canopen
 import numpy as np
 import pytest
 
-from coexos_id import names
 from coexos_id.control import cia402
-from coexos_id.control.profile import (DEFAULT_PROFILE, ProfileError, check_schedule, frame_bits, load_profile,
-                                       schedule_us)
+from coexos_id.control.profile import (
+    DEFAULT_PROFILE,
+    ProfileError,
+    check_schedule,
+    frame_bits,
+    load_profile,
+    schedule_us,
+)
+from coexos_id.model import names
 
 
 @pytest.fixture(scope="module")

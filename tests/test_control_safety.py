@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 
 from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
-from coexos_id.control.safety import (EStopInput, Fault, HeartbeatWatchdog, SafetyLayer, rest_mismatch)
+from coexos_id.control.safety import (
+    EStopInput,
+    Fault,
+    HeartbeatWatchdog,
+    SafetyLayer,
+    rest_mismatch,
+)
 
 OK_SW = np.full(5, 0x0227)       # operation enabled, remote
 

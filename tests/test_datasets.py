@@ -18,7 +18,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coexos_id import cli, datasets, datasets_align, datasets_csv, names, protocol, trialio
+from coexos_id.cli import main as cli
+from coexos_id.data import align as datasets_align
+from coexos_id.data import csv_import as datasets_csv
+from coexos_id.data import datasets, trialio
+from coexos_id.experiments import protocol
+from coexos_id.model import names
 
 FS = 100.0
 EXAMPLES = Path(__file__).resolve().parent.parent / "datasets" / "examples"
@@ -120,7 +125,7 @@ def test_valid_dataset_has_no_problems_and_loads(valid_dataset):
 
 def test_participant_base_params_take_the_measured_values(valid_dataset):
     part = datasets.load(valid_dataset).manifest.participant("P01")
-    from coexos_id import params
+    from coexos_id.model import params
     flat = params.to_flat(part.base_params())
     assert flat["arm.upper_arm_length_m"] == pytest.approx(0.286)
     assert flat["shoulder.l0_m"] == pytest.approx(0.18)

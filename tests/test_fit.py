@@ -12,10 +12,12 @@ import jax
 import numpy as np
 import pytest
 
-from coexos_id import experiments, fitting, protocol
-from coexos_id import fit as F
-from coexos_id import params as P
-from coexos_id.physics import default_sim_config
+from coexos_id.experiments import protocol
+from coexos_id.experiments import simulate as experiments
+from coexos_id.identify import residuals as F
+from coexos_id.identify import run as fitting
+from coexos_id.model import params as P
+from coexos_id.physics.forces import default_sim_config
 
 # Not drives.R2.coulomb_nm: the torque sensors sit on the output side of the gears, and the fit's
 # drives follow the measured angles, so a drive's friction changes neither the simulated motion nor
@@ -315,9 +317,9 @@ def test_fit_with_an_optax_optimiser(fit_sim, tmp_path):
 
 def test_a_precision_other_than_the_recipes_is_named(fit_sim, caplog):
     """The recipe's ``x64`` is a process setting: a fit run from Python without it set says so."""
-    from coexos_id import datasets
+    from coexos_id.data import datasets
     trials = fitting.raw_trials_from_dataset(datasets.load(BUNDLED))[:1]
-    with caplog.at_level(logging.WARNING, logger="coexos_id.fit"):
+    with caplog.at_level(logging.WARNING, logger="coexos_id.identify.residuals"):
         pb = fitting.build_problem(trials, fitting.FitConfig(x64=False, fit_offsets=False), sim=fit_sim)
     assert "asks for float32 but JAX runs in float64" in caplog.text
     assert "jaxsetup.configure(x64=False)" in caplog.text
@@ -458,7 +460,7 @@ def test_consider_covariance_carries_the_error_of_parameters_held_fixed():
 
 def test_feedforward_reference_inverts_the_drive_loop():
     """With the feed-forward, the PD loop of the simulated drives produces exactly the torque the motion needed."""
-    from coexos_id.physics import default_sim_config
+    from coexos_id.physics.forces import default_sim_config
     cfg = default_sim_config()
     dt, n = 0.002, 1500
     t = np.arange(n) * dt

@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coexos_id import params as P
-from coexos_id import protocol
+from coexos_id.experiments import protocol
+from coexos_id.model import params as P
 
 SECONDS = 0.3
 

@@ -1,4 +1,4 @@
-"""Paper Eqs. 5-8 (coexos_id.kinematics) and `coexos-id kinematics`."""
+"""Paper Eqs. 5-8 (coexos_id.model.kinematics) and `coexos-id kinematics`."""
 
 import subprocess
 import sys
@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from coexos_id import kinematics as k
+from coexos_id.model import kinematics as k
 
 
 def test_eq5_reference_values():

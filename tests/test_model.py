@@ -7,9 +7,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from coexos_id import model, names, protocol
-from coexos_id.anthropometry import reference_segments, segments_table
-from coexos_id.reference import ReferenceSimulator
+from coexos_id.experiments import protocol
+from coexos_id.model import build as model
+from coexos_id.model import names
+from coexos_id.model.anthropometry import reference_segments, segments_table
+from coexos_id.physics.reference import ReferenceSimulator
 
 SCENES = ["coexos.xml", "arm.xml", "scene.xml"]
 
@@ -30,7 +32,7 @@ def test_every_model_file_steps_2s_without_warning(xml):
 
 @pytest.mark.parametrize("side", model.SIDES)
 def test_scene_with_physics_steps_2s_without_warning(side, sim_config, default_params):
-    from coexos_id.sim import Simulator
+    from coexos_id.physics.sim import Simulator
     sim = Simulator(side, substeps=5)
     spec = protocol.experiment("IV", speed_deg_s=60.0, settle_s=0.1)
     q, qd, _ = protocol.reference(spec, sim.dt)
@@ -69,7 +71,8 @@ def test_xml_defaults_equal_the_reference_participant(default_params):
 
 def test_apply_changes_mjx_model_like_numpy(default_params):
     import jax
-    from coexos_id import params as P
+
+    from coexos_id.model import params as P
     flat = P.to_flat(default_params)
     flat["arm.upper_arm_length_m"] = 0.31
     flat["geometry.d0_m"] = 0.04
@@ -111,7 +114,7 @@ def test_left_arm_is_the_mirror_image():
 
 
 def test_exported_mjcf_reloads_with_the_parameters(tmp_path, default_params):
-    from coexos_id import params as P
+    from coexos_id.model import params as P
     flat = P.to_flat(default_params)
     flat["arm.forearm_mass_kg"] = 1.5
     p = P.from_flat(flat)

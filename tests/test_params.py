@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coexos_id import params as P
+from coexos_id.model import params as P
 
 
 def test_flat_names_are_unique_and_carry_units(default_params):

@@ -3,9 +3,9 @@
 import jax
 import numpy as np
 import pytest
-
-from coexos_id import reference
 from conftest import fast_reference, stack_conditions
+
+from coexos_id.physics import reference
 
 # Two conditions covering every force: III (both cuffs, all passive joints free:
 # springs, friction, stops, tissue, girdle) and IV (everything locked).

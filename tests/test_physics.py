@@ -1,12 +1,12 @@
-"""Force laws of coexos_id.physics on their own: shapes, signs, limits, and strict broadcasting."""
+"""Force laws of coexos_id.physics.forces on their own: shapes, signs, limits, and strict broadcasting."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coexos_id import physics
-from coexos_id.params import HYSTERESIS_THRESHOLDS_M
+from coexos_id.model.params import HYSTERESIS_THRESHOLDS_M
+from coexos_id.physics import forces as physics
 
 THR = jnp.asarray(HYSTERESIS_THRESHOLDS_M)
 
@@ -69,7 +69,7 @@ def test_end_stop_is_silent_inside_the_range_and_c1():
 
 
 def test_girdle_pulls_towards_eq5():
-    from coexos_id import kinematics
+    from coexos_id.model import kinematics
     # humerus elevated 90 deg in the sagittal plane: distal axis (-z of the body frame) points forward (+y)
     rot = jnp.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
     assert float(physics.humeral_elevation_rad(rot)) == pytest.approx(np.pi / 2, abs=1e-5)
@@ -81,8 +81,8 @@ def test_girdle_pulls_towards_eq5():
 
 def test_generalized_forces_under_strict_rank_promotion(sim, default_params, sim_config):
     """Our maths has no implicit broadcasting (checked like equinox does)."""
-    from coexos_id.reference import ReferenceSimulator
-    from coexos_id import protocol
+    from coexos_id.experiments import protocol
+    from coexos_id.physics.reference import ReferenceSimulator
     spec = protocol.experiment("III")
     ref = ReferenceSimulator(sim, default_params, spec.condition(), sim_config)
     ref.reset(np.zeros(5))

@@ -1,4 +1,4 @@
-"""Multiple shooting (coexos_id/shooting.py): exact segmentation, a right Jacobian, the same optimum.
+"""Multiple shooting (coexos_id/identify/shooting.py): exact segmentation, a right Jacobian, the same optimum.
 
 On a 1 s slice of Experiment III at the fit's 1 ms step (1,000 steps, 100 samples), in 3 segments.
 """
@@ -8,11 +8,18 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from test_fit import (
+    FITTED_DEVICE,
+    FITTED_PARTICIPANT,
+    NOISE_D,
+    NOISE_T,
+    _trials,
+    _truth,
+)
 
-from coexos_id import fitting, shooting
-from coexos_id.physics import default_sim_config
-
-from test_fit import FITTED_DEVICE, FITTED_PARTICIPANT, NOISE_D, NOISE_T, _trials, _truth
+from coexos_id.identify import run as fitting
+from coexos_id.identify import shooting
+from coexos_id.physics.forces import default_sim_config
 
 N_SEG = 3
 

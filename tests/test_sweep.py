@@ -19,13 +19,14 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
-import pytest
 import pyarrow.parquet as pq
+import pytest
 import zarr
 from scipy.stats import spearmanr
 
-from coexos_id import cli, sweep
-from coexos_id.sweep_metrics import metric_names
+from coexos_id.cli import main as cli
+from coexos_id.sweep import run as sweep
+from coexos_id.sweep.metrics import metric_names
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = os.environ.get("COEXOS_JAX_CACHE", str(ROOT / ".jax_cache"))
@@ -39,7 +40,7 @@ KILLER = textwrap.dedent("""
     import os, signal, sys
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=True)
-    from coexos_id import sweep
+    from coexos_id.sweep import run as sweep
     cfg = sweep.load_config(sys.argv[1])
     sweep.run_sweep(cfg, sys.argv[2], progress=False,
                     on_chunk=lambda k: os.kill(os.getpid(), signal.SIGKILL))
@@ -187,7 +188,7 @@ def test_finished_sweep_resume_is_a_no_op_and_changed_config_is_refused(referenc
 
 
 def test_resume_refuses_changed_base_parameters(reference, tmp_path):
-    from coexos_id import params
+    from coexos_id.model import params
     base = params.save(params.default_params(), tmp_path / "base.json")
     cfg_file = tmp_path / "based.toml"
     cfg_file.write_text(CONFIG.replace('seed = 3', 'seed = 3\nbase_params = "base.json"'))

@@ -14,8 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coexos_id import cli, names, sweep, sweep_config as sc, sweep_metrics as sm
-from coexos_id.sim import Trajectory
+from coexos_id.cli import main as cli
+from coexos_id.model import names
+from coexos_id.physics.sim import Trajectory
+from coexos_id.sweep import config as sc
+from coexos_id.sweep import metrics as sm
+from coexos_id.sweep import run as sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -66,11 +66,12 @@ def _stats(x) -> dict:
 # ---------------------------------------------------------------------------- A1
 
 def time_law(seconds: float, feedforward: bool, hz: float = 1000.0) -> dict:
-    from coexos_id import params, protocol
     from coexos_id.control import cia402
     from coexos_id.control.profile import load_profile
     from coexos_id.control.safety import SafetyLayer
     from coexos_id.control.session import make_law
+    from coexos_id.experiments import protocol
+    from coexos_id.model import params
     prof = load_profile(real_bus=False).with_sync_hz(hz)
     spec = protocol.experiment("IV", released=True)
     law = make_law(prof, "passive", params.default_params(), spec, feedforward=feedforward)
@@ -107,9 +108,9 @@ def time_law(seconds: float, feedforward: bool, hz: float = 1000.0) -> dict:
 # ---------------------------------------------------------------------------- A2
 
 def time_bus_loop(seconds: float, hz: float = 1000.0, bus_log: bool = True) -> dict:
-    from coexos_id import protocol
     from coexos_id.control.profile import load_profile
     from coexos_id.control.session import SessionConfig, run_session
+    from coexos_id.experiments import protocol
     prof = load_profile(real_bus=False).with_sync_hz(hz)
     # timing, not a safety test: watchdogs wide open so that a late frame does not end the run
     prof = dataclasses.replace(prof, safety=dataclasses.replace(prof.safety, stale_feedback_cycles=100_000,
@@ -141,9 +142,10 @@ def quality_run(mode: str, feedforward: bool, released: bool, participant: str |
                 p12_scale: float = 1.0) -> dict:
     """``p12_scale``: the P1/P2 spring stiffness times this, in the controller's model and the plant
     alike (a design variant of the device; 1 = the default parameters)."""
-    from coexos_id import params, protocol
     from coexos_id.control.profile import load_profile
     from coexos_id.control.session import SessionConfig, run_session
+    from coexos_id.experiments import protocol
+    from coexos_id.model import params
     spec = protocol.experiment("IV", released=released)
     prof = load_profile(real_bus=False)
     participant = participant or ("active" if mode == "transparent" else "relaxed")

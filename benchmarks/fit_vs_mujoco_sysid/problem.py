@@ -17,7 +17,7 @@ The bare-MJCF variant (built from ``models/coexos.xml`` with MjSpec edits):
   ``frictionloss`` -- the only slider physics mujoco.sysid can express;
 * R1-R5 driven by MJCF ``position`` actuators (kp, kv = the drive gains of
   ``physics.default_sim_config()``) following the paper-like elevation
-  reference of ``coexos_id.protocol``;
+  reference of ``coexos_id.experiments.protocol``;
 * two ``jointpos`` sensors: the measured d3 (P3) and P4 positions.
 
 Why not the arm: the project's arm is joined to the cuffs by explicit tissue
@@ -41,9 +41,11 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
-from coexos_id import names, physics, protocol
-from coexos_id.model import MODELS_DIR
-from coexos_id.params import default_params
+from coexos_id.experiments import protocol
+from coexos_id.model import names
+from coexos_id.model.build import MODELS_DIR
+from coexos_id.model.params import default_params
+from coexos_id.physics import forces as physics
 
 EXO_XML = MODELS_DIR / "coexos.xml"
 HELD_JOINTS = (names.P1, names.P2, names.R_UA, names.R_FA)

@@ -14,7 +14,7 @@ column of each trial divided by its measured norm / sqrt(2)):
 * mujoco.sysid: ``optimize(..., optimizer="mujoco")`` -- box-constrained
   Gauss-Newton with finite-difference Jacobians from ``mujoco.rollout`` on all
   CPU cores; 95 % intervals from ``calculate_intervals``.
-* coexos-id: Levenberg-Marquardt (``coexos_id.fit.lm_step``) with exact
+* coexos-id: Levenberg-Marquardt (``coexos_id.identify.residuals.lm_step``) with exact
   forward-mode Jacobians through MJX (the values written into the mjx.Model),
   bounds through ``fit.to_physical``; 95 % intervals from ``fit.covariance`` /
   ``fit.confidence_intervals``.  On a GPU the trials are vmapped; on a CPU a
@@ -42,7 +42,6 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent.parent))
 
 import problem as PB  # noqa: E402  (benchmarks/fit_vs_mujoco_sysid/problem.py)
-
 
 # ---------------------------------------------------------------------------
 # Machine
@@ -76,7 +75,14 @@ def machine_info() -> dict:
 def import_sysid():
     """The parts of mujoco.sysid used here (needs absl-py, colorama, tabulate, PyYAML; not imageio/plotly/jinja2)."""
     try:
-        from mujoco.sysid._src import model_modifier, optimize, parameter, residual, timeseries, trajectory
+        from mujoco.sysid._src import (
+            model_modifier,
+            optimize,
+            parameter,
+            residual,
+            timeseries,
+            trajectory,
+        )
     except ModuleNotFoundError as e:
         raise SystemExit(f"error: mujoco.sysid needs {e.name!r}: install the 'bench' extra "
                          "(pip install -e '.[bench]') or absl-py colorama tabulate PyYAML") from None
@@ -140,7 +146,7 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from coexos_id import fit
+    from coexos_id.identify import residuals as fit
 
     t_start = time.perf_counter()
     model = PB.bare_spec({p.name: p.initial for p in specs}).compile()
@@ -233,7 +239,7 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
     elif mode == "fd":
         # Central differences from the compiled residual alone (as `jacobian = "fd"` of coexos-id fit):
         # vmapped over trials on an accelerator, a loop over trials on a CPU; 2n residual calls.
-        from coexos_id.fitting import FitConfig
+        from coexos_id.identify.run import FitConfig
         h = FitConfig.fd_step
         on_cpu = jax.default_backend() == "cpu"
         if on_cpu:
@@ -260,7 +266,7 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
     elif mode == "fd-batch":
         # Central differences as ONE batched program: the 2n perturbed parameter sets x all trials are
         # lanes of a vmap (on a CPU MJX is dispatch-bound at batch 1: batching is ~25x the throughput).
-        from coexos_id.fitting import FitConfig
+        from coexos_id.identify.run import FitConfig
         h = FitConfig.fd_step
         over_trials = jax.vmap(residual, in_axes=(None, None, 0, 0, 0, 0))
         res_c = jax.jit(over_trials).lower(ua, mx, qpos0, ctrl, meas, w).compile()
@@ -468,7 +474,7 @@ def main(argv=None) -> int:
                "ratios": {"wall_time_sysid_over_coexos": sy["wall_s"] / co["wall_s"],
                           "optimize_time_sysid_over_coexos": sy["optimize_s"] / co["optimize_s"],
                           "max_error_coexos_over_sysid": co["max_rel_error"] / max(sy["max_rel_error"], 1e-300)}}
-        from coexos_id.params import write_json_atomic
+        from coexos_id.model.params import write_json_atomic
         write_json_atomic(args.json, to_jsonable(out))
         print(f"wrote {args.json}")
     return 0

@@ -31,8 +31,9 @@ import jax.numpy as jnp
 def make_variants(sub: int) -> dict:
     """The variants, by name (imports inside: call after ``jaxsetup.configure``)."""
     from mujoco import mjx
-    from coexos_id import physics
-    from coexos_id.sim import Simulator
+
+    from coexos_id.physics import forces as physics
+    from coexos_id.physics.sim import Simulator
 
     class JacSim(Simulator):
         def _site_jacobian(self, d, site):
@@ -50,8 +51,11 @@ def make_variants(sub: int) -> dict:
             return d, state, physics.StepForces(d.qfrc_applied, jnp.zeros_like(d.qvel), zero,
                                                 jnp.zeros((2, 3), d.qvel.dtype))
 
-    from mujoco.mjx._src import forward as mjx_forward, passive as mjx_passive, smooth
-    from coexos_id.physics import generalized_forces
+    from mujoco.mjx._src import forward as mjx_forward
+    from mujoco.mjx._src import passive as mjx_passive
+    from mujoco.mjx._src import smooth
+
+    from coexos_id.physics.forces import generalized_forces
 
     class LeanSim(Simulator):
         """Only the stages this model uses, and one factorisation per step (the implicit-damping one)."""
@@ -91,7 +95,9 @@ def main() -> None:
 
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=args.x64)
-    from coexos_id import params, physics, protocol
+    from coexos_id.experiments import protocol
+    from coexos_id.model import params
+    from coexos_id.physics import forces as physics
 
     sub = 10
     variants = make_variants(sub)

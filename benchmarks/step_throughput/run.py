@@ -4,7 +4,7 @@ Peers, all on the same machine in the same run:
   * C MuJoCo, bare MJCF: ``mujoco.rollout`` on all cores with zero applied force.
     An upper bound for C: it runs none of our physics (springs, smooth friction,
     tissue hysteresis, girdle), which ``mujoco.rollout`` cannot express.
-  * C MuJoCo with our physics: ``coexos_id.reference`` (mj_step1/mj_step2 with the
+  * C MuJoCo with our physics: ``coexos_id.physics.reference`` (mj_step1/mj_step2 with the
     jitted force function called from Python each step) -- what the parity test runs.
   * MJX: ``Simulator.rollout`` jitted (batch 1) and vmapped (batch B), float32.
 
@@ -35,8 +35,12 @@ def main() -> None:
     jaxsetup.configure(x64=args.x64)
     import mujoco
     from mujoco import rollout as c_rollout
-    from coexos_id import params, physics, protocol, reference
-    from coexos_id.sim import Simulator
+
+    from coexos_id.experiments import protocol
+    from coexos_id.model import params
+    from coexos_id.physics import forces as physics
+    from coexos_id.physics import reference
+    from coexos_id.physics.sim import Simulator
 
     sim = Simulator(substeps=10)
     p, cfg = params.default_params(), physics.default_sim_config()

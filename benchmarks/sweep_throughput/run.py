@@ -112,8 +112,10 @@ def main() -> None:
     import jax
     import mujoco
     import numpy as np
-    from coexos_id import sweep, sweep_config
-    from coexos_id.sweep_metrics import metric_names
+
+    from coexos_id.sweep import config as sweep_config
+    from coexos_id.sweep import run as sweep
+    from coexos_id.sweep.metrics import metric_names
 
     devices = jax.devices()
     dev = devices[0]
@@ -182,7 +184,9 @@ def main() -> None:
     # --- C MuJoCo, bare MJCF, mujoco.rollout ------------------------------------------------
     if not args.skip_c:
         from mujoco import rollout as c_rollout
-        from coexos_id import experiments, protocol
+
+        from coexos_id.experiments import protocol
+        from coexos_id.experiments import simulate as experiments
         sim = experiments.simulator("right", "male", args.substeps)
         m = sim.mj
         n_steps = steps_per_sample or int(round(args.seconds / sim.dt)) // args.substeps * args.substeps

@@ -28,10 +28,10 @@ import can
 import canopen
 import numpy as np
 
-from coexos_id import names
 from coexos_id.control import cia402
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.safety import EStopInput, Fault, HeartbeatWatchdog
+from coexos_id.model import names
 
 log = logging.getLogger(__name__)
 

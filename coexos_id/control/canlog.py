@@ -24,9 +24,9 @@ from pathlib import Path
 import can
 import numpy as np
 
-from coexos_id import trialio
 from coexos_id.control import cia402
 from coexos_id.control.profile import DeviceProfile
+from coexos_id.data import trialio
 
 LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc")
 

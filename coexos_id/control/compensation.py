@@ -11,7 +11,7 @@ of the GH kinematics); evaluated every cycle from the five measured joint angles
 Everything the controller does not measure is estimated from the identified model:
 
 * the GH centre follows the paper's Eq. 5 with the identified ``l0`` (tabulated once from
-  ``coexos_id.kinematics``) as a function of the humeral elevation;
+  ``coexos_id.model.kinematics``) as a function of the humeral elevation;
 * the humerus points from the GH through the upper-arm cuff (the arm is free to rotate about the
   GH, so radial tissue deflection relaxes; what remains is axial and rotational);
 * released passive joints sit where the kinematics put them (P1/P2 follow the GH horizontally,
@@ -40,8 +40,12 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from coexos_id import names
-from coexos_id.forcelaws import HYSTERESIS_THRESHOLDS_M, smooth_friction_force, tissue_wrench
+from coexos_id.model import names
+from coexos_id.physics.forcelaws import (
+    HYSTERESIS_THRESHOLDS_M,
+    smooth_friction_force,
+    tissue_wrench,
+)
 
 GH_TABLE_STEP_DEG = 0.05
 
@@ -130,7 +134,9 @@ class Compensator:
 
     def __init__(self, p, *, side: str = "right", sex: str = "male", locked=None, strapped=(1.0, 1.0),
                  friction_w_eps_rad_s: float = 0.05, workdir: str | Path | None = None):
-        from coexos_id import kinematics, model, physics
+        from coexos_id.model import build as model
+        from coexos_id.model import kinematics
+        from coexos_id.physics import forces as physics
         self.side, self.sex = side, sex
         self.locked = np.ones(6) if locked is None else np.asarray(locked, float)
         self.strapped = np.asarray(strapped, float)

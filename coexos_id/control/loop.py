@@ -31,12 +31,12 @@ import time
 import can
 import numpy as np
 
-from coexos_id import names
 from coexos_id.control import cia402
 from coexos_id.control.bus import Master
 from coexos_id.control.modes import ControlLaw, start_pose_problem
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.safety import EStopInput, Fault, SafetyLayer, rest_mismatch
+from coexos_id.model import names
 
 
 class Phase(enum.IntEnum):

@@ -126,7 +126,7 @@ def start_pose_problem(q_now, q_ref0, tolerance_rad: float = 0.1) -> str | None:
     """Why the device may not start the task from ``q_now`` (too far from the reference's start)."""
     diff = np.abs(np.asarray(q_now) - np.asarray(q_ref0))
     if (diff > tolerance_rad).any():
-        from coexos_id import names
+        from coexos_id.model import names
         j = int(np.argmax(diff))
         return (f"{names.ACTIVE_JOINTS[j]} is {math.degrees(diff[j]):.1f} deg from the task's start pose "
                 f"(at most {math.degrees(tolerance_rad):.1f} deg); move the device to the start pose first")

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from coexos_id import names
+from coexos_id.model import names
 
 CONTROLLER_DIR = Path(__file__).resolve().parent.parent.parent / "controller"
 DEFAULT_PROFILE = CONTROLLER_DIR / "coexos.toml"
@@ -303,7 +303,7 @@ def load_profile(path: str | Path = DEFAULT_PROFILE, *, real_bus: bool = True) -
 
 
 def _mjcf_ranges() -> dict[str, tuple[float, float]]:
-    from coexos_id import model
+    from coexos_id.model import build as model
     m = model.base_model("right")
     return {j: tuple(float(x) for x in m.jnt_range[m.joint(j).id]) for j in names.ACTIVE_JOINTS}
 

@@ -25,8 +25,8 @@ import threading
 
 import numpy as np
 
-from coexos_id import names
 from coexos_id.control.profile import DeviceProfile
+from coexos_id.model import names
 
 
 class Fault(enum.Enum):

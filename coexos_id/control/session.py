@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from coexos_id import names
 from coexos_id.control import canlog
 from coexos_id.control.bus import BusLog, Master, MasterError
 from coexos_id.control.loop import LOG_COLUMNS, ControlLoop, LoopConfig, RunResult
 from coexos_id.control.profile import DEFAULT_PROFILE, DeviceProfile, load_profile
 from coexos_id.control.safety import EStopInput, SafetyLayer
+from coexos_id.model import names
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +70,7 @@ class SessionResult:
 
 
 def _spec(cfg: SessionConfig):
-    from coexos_id import protocol
+    from coexos_id.experiments import protocol
     return cfg.spec if cfg.spec is not None else protocol.experiment("IV")
 
 
@@ -107,7 +107,7 @@ _SIMS: dict = {}
 
 
 def _simulator(side, sex):
-    from coexos_id.sim import Simulator
+    from coexos_id.physics.sim import Simulator
     key = (side, sex)
     if key not in _SIMS:
         _SIMS[key] = Simulator(side, sex, substeps=1)
@@ -116,9 +116,9 @@ def _simulator(side, sex):
 
 def make_law(profile: DeviceProfile, mode: str, p, spec, *, side="right", sex="male", feedforward=True):
     """Compensator + control law of ``mode`` for task ``spec`` at the profile's control rate."""
-    from coexos_id import protocol
     from coexos_id.control.compensation import Compensator
     from coexos_id.control.modes import ControlLaw
+    from coexos_id.experiments import protocol
     cond = spec.condition()
     comp = Compensator(p, side=side, sex=sex, locked=np.asarray(cond.lock), strapped=np.asarray(cond.strapped))
     q_ref = qd_ref = None
@@ -137,8 +137,8 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
     import can
     if cfg.realtime:
         sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
-    from coexos_id import params as params_lib
     from coexos_id.control.simdevice import MASTER_SIDE, FaultyBus, SyncClock
+    from coexos_id.model import params as params_lib
     spec = _spec(cfg)
     profile = (cfg.profile_path if isinstance(cfg.profile_path, DeviceProfile)
                else load_profile(cfg.profile_path, real_bus=not cfg.sim))
@@ -220,20 +220,20 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
                                         sync_period_s=profile.bus.period_s if (cfg.sim and not cfg.realtime) else None)
             if law.q_ref is not None:
                 _add_reference(imp, result)
-            from coexos_id import trialio
+            from coexos_id.data import trialio
             trialio.write_trial(out / "trial.parquet", imp.columns, imp.meta, overwrite=True)
             summary["trial"] = {"path": str(out / "trial.parquet"), **{k: imp.report[k] for k in (
                 "samples", "sample_rate_hz", "duration_s", "time_offsets", "truncated_at_s")}}
         except canlog.CanLogError as e:
             summary["trial"] = {"error": str(e)}
     _write_control_log(out / "control_log.parquet", result)
-    from coexos_id.params import write_json_atomic
+    from coexos_id.model.params import write_json_atomic
     write_json_atomic(out / "summary.json", summary)
     return SessionResult(result, out, summary, device, master)
 
 
 def _start_pose(spec) -> np.ndarray:
-    from coexos_id import protocol
+    from coexos_id.experiments import protocol
     return protocol.reference(spec, 0.01)[0][0]
 
 
@@ -287,8 +287,10 @@ def serve_sim_device(profile: DeviceProfile, p, spec, *, port: int = 29536, chan
                      plant: str = "mujoco"):
     """Run the simulated device in real time behind a socketcand server on 127.0.0.1:``port``
     until ``duration_s``, Ctrl-C, or (``stop_on_stdin_eof``) the parent closing our stdin."""
-    import can
     import threading
+
+    import can
+
     from coexos_id.control.simdevice import SocketcandHub
     sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     hub = SocketcandHub(channel, port)

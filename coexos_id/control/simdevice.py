@@ -2,7 +2,7 @@
 node) on a python-can bus, in front of the C-MuJoCo plant of exoskeleton + arm.
 
 Plant
-    ``coexos_id.reference.ReferenceSimulator`` with the parameters given (the "true" device and
+    ``coexos_id.physics.reference.ReferenceSimulator`` with the parameters given (the "true" device and
     participant).  The drives are torque sources: the simulation config's position gains are zero
     and ``extra_torque`` is the torque each drive applies (target torque x rated torque, limited by
     its 0x6072), on top of the physics' drive friction, viscous loss, reflected rotor inertia and
@@ -52,11 +52,11 @@ import canopen
 import mujoco
 import numpy as np
 
-from coexos_id import names
 from coexos_id.control import cia402
-from coexos_id.control.compensation import _np_tree, TissueArrays
-from coexos_id.forcelaws import tissue_wrench
+from coexos_id.control.compensation import TissueArrays, _np_tree
 from coexos_id.control.profile import PARTICIPANTS, DeviceProfile
+from coexos_id.model import names
+from coexos_id.physics.forcelaws import tissue_wrench
 
 log = logging.getLogger(__name__)
 
@@ -250,7 +250,8 @@ class Participant:
         if kind == "relaxed":
             return
         import jax
-        from coexos_id import protocol
+
+        from coexos_id.experiments import protocol
         q_ref, _, _ = protocol.reference(spec, sim.dt)
         qpos = np.asarray(jax.vmap(sim.initial_qpos)(q_ref))
         quat = qpos[:, sim.idx.shoulder_qpos:sim.idx.shoulder_qpos + 4]
@@ -319,9 +320,11 @@ class Plant:
     def __init__(self, sim, p, cond, spec, *, participant: Participant, torque_noise_nm: float = 0.02,
                  seed: int = 0, metrics: bool = True):
         import dataclasses as dc
+
         import jax.numpy as jnp
-        from coexos_id import physics
-        from coexos_id.reference import ReferenceSimulator
+
+        from coexos_id.physics import forces as physics
+        from coexos_id.physics.reference import ReferenceSimulator
         self.sim, self.p = sim, p
         cfg = physics.default_sim_config()
         self._kp, self._kd = np.asarray(cfg.kp_nm_per_rad), np.asarray(cfg.kd_nm_s_per_rad)
@@ -330,7 +333,7 @@ class Plant:
         import jax
         cond = jax.tree.map(jnp.asarray, cond)     # device arrays once: fewer transfers per jitted step
         self.ref = ReferenceSimulator(sim, p, cond, dc.replace(cfg, kp_nm_per_rad=jnp.zeros(5), kd_nm_s_per_rad=jnp.zeros(5)))
-        from coexos_id import protocol
+        from coexos_id.experiments import protocol
         q0, _, _ = protocol.reference(spec, sim.dt)
         self.ref.reset(q0[0])
         # compile the jitted force function now, not in the first SYNC (it takes seconds)

@@ -11,7 +11,7 @@ device once on the bench; this script stands in for that measurement:
   group, with the bench method that would give it);
 * every participant parameter = the population value of ``params.default_params()`` (a patient is
   not measured on the bench), and ``cohort`` holds the population spread of the tissue and shoulder
-  parameters from the generator's priors (``coexos_id/cohort.py``: ``PRIORS``,
+  parameters from the generator's priors (``coexos_id/data/cohort.py``: ``PRIORS``,
   ``TISSUE_SCALE_SD``) — the Gaussian prior of the new-patient fit, standing in for a cohort fit.
 
 The file is a complete parameter file (``params.load`` reads it) in the format of a fit's
@@ -60,7 +60,7 @@ def bench_rule(name: str):
 
 def population_sd(name: str, value: float) -> float | None:
     """Absolute spread of a participant parameter across the population (generator's priors)."""
-    from coexos_id import cohort
+    from coexos_id.data import cohort
     pr = cohort._prior_for(name, cohort.PARTICIPANT_PRIORS)   # noqa: SLF001 -- the priors' one reader
     if pr is None or pr.kind == "fixed":
         return None
@@ -73,7 +73,7 @@ def population_sd(name: str, value: float) -> float | None:
 
 
 def build(truth_path: Path, seed: int = SEED) -> dict:
-    from coexos_id import params as P
+    from coexos_id.model import params as P
     truth = json.loads(truth_path.read_text())
     true_dev = {n: e["value"] for n, e in truth["device"]["parameters"].items()}
     rng = np.random.Generator(np.random.PCG64(seed))
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=SEED)
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args(argv)
-    from coexos_id import params as P
+    from coexos_id.model import params as P
     if a.out.exists() and not a.overwrite:
         print(f"{a.out} exists; pass --overwrite to replace it", file=sys.stderr)
         return 2

@@ -10,7 +10,7 @@ Method: a scrambled Sobol design over the parameters below (bounds around physic
 values), every sample simulated in Experiment I and in Experiment IV locked/released/unloaded
 by one vmapped MJX program, metrics computed on the device; then a second, narrower design
 around the best sample.  Prints the best samples; the chosen values are written into
-``coexos_id/params.py::default_params`` by hand, with this script's output recorded in
+``coexos_id/model/params.py::default_params`` by hand, with this script's output recorded in
 ``datasets/calibration/README.md``.
 
 Usage:  python datasets/calibration/calibrate.py --samples 4096 [--rounds 2] [--seed 0]
@@ -94,8 +94,10 @@ def main():
         LOG.update(k for k, (a, b) in WIDE.items() if a > 0 and b / a >= 10)
     from coexos_id import jaxsetup
     jaxsetup.configure()
-    from coexos_id import params as P, physics, protocol
-    from coexos_id.sim import Simulator
+    from coexos_id.experiments import protocol
+    from coexos_id.model import params as P
+    from coexos_id.physics import forces as physics
+    from coexos_id.physics.sim import Simulator
 
     sim = Simulator(substeps=10)
     base = P.default_params()

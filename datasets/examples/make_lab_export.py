@@ -24,7 +24,8 @@ EXTRA_DAQ_DELAY_S = 0.017       # the DAQ's clock offset added on top of the bun
 
 
 def main() -> None:
-    from coexos_id import datasets, names
+    from coexos_id.data import datasets
+    from coexos_id.model import names
     ds = datasets.load(BUNDLED / "dataset")
     tr = ds.trial(TRIAL)
     truth = json.loads((BUNDLED / "truth.json").read_text())

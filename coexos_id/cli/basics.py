@@ -1,0 +1,129 @@
+"""Subcommands of the spine: kinematics, params, simulate, demo."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _range(text: str) -> np.ndarray:
+    from coexos_id.cli.errors import UserError
+    try:
+        start, stop, step = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP:STEP in degrees, got {text!r}") from None
+    if step <= 0 or stop < start:
+        raise argparse.ArgumentTypeError(f"need STEP > 0 and STOP >= START, got {text!r}")
+    n = int(np.floor((stop - start) / step + 1e-9)) + 1
+    if n > 100000:
+        raise UserError(f"{n} angles requested; use a larger STEP")
+    return start + step * np.arange(n)
+
+
+def register(sub) -> None:
+    from coexos_id.experiments import protocol
+    from coexos_id.model import kinematics as k
+
+    p = sub.add_parser("kinematics", help="paper Eqs. 5-8: GH centre and passive displacements as CSV")
+    p.add_argument("--phi", type=_range, default=_range("0:120:5"), metavar="START:STOP:STEP",
+                   help="elevation angles [deg] (default 0:120:5)")
+    p.add_argument("--l0", type=float, default=k.L0_MM, metavar="MM", help="initial |SG| [mm] (default 180)")
+    p.add_argument("--d0", type=float, default=k.D0_MM, metavar="MM", help="R2 above the GH [mm] (default 30)")
+    p.add_argument("--l2", type=float, default=k.L2_MM, metavar="MM", help="GH to upper-arm rotation [mm] (150)")
+    p.add_argument("--phi0", type=float, default=k.PHI0_DEG, metavar="DEG", help="initial angle of Eq. 8 (0)")
+    p.add_argument("--reading", choices=k.READINGS, default=k.READING_SIGN_CORRECTED,
+                   help="reading of Eq. 7's ground link (see coexos_id/model/kinematics.py)")
+    p.set_defaults(run=run_kinematics)
+
+    p = sub.add_parser("params", help="write or list the default parameter set")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--defaults", type=Path, metavar="FILE.json", help="write the default parameters")
+    g.add_argument("--list", action="store_true", help="print every parameter name with its unit")
+    g.add_argument("--check", type=Path, metavar="FILE.json", help="validate a parameter file")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(run=run_params)
+
+    p = sub.add_parser("simulate", help="simulate one trial of the paper's protocol and write it")
+    p.add_argument("--experiment", choices=protocol.EXPERIMENTS, default="I")
+    p.add_argument("--plane", type=float, default=None, metavar="DEG", help="elevation plane (default 90)")
+    p.add_argument("--elbow", type=float, default=None, metavar="DEG", help="elbow angle alpha (180 = extended)")
+    p.add_argument("--released", action="store_true", help="Experiment IV with the passive joints released")
+    p.add_argument("--speed", type=float, default=15.0, metavar="DEG_S", help="mean elevation speed (15)")
+    p.add_argument("--params", type=Path, default=None, metavar="FILE.json", help="parameter file (defaults)")
+    p.add_argument("--side", choices=("right", "left"), default="right")
+    p.add_argument("--x64", action="store_true", help="simulate in float64")
+    p.add_argument("--out", type=Path, required=True, metavar="TRIAL.parquet")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(run=run_simulate)
+
+    p = sub.add_parser("demo", help="end-to-end run on the bundled data: fit a participant, report, control")
+    p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR")
+    p.add_argument("--participant", default=None, metavar="ID", help="bundled participant to fit (default: first)")
+    p.add_argument("--control-seconds", type=float, default=10.0)
+    p.set_defaults(run=run_demo)
+
+
+def run_kinematics(args) -> int:
+    from coexos_id.model import kinematics as k
+    table = k.kinematics_table(args.phi, args.l0, args.d0, args.l2, args.phi0, args.reading)
+    cols = list(table)
+    rows = np.stack([np.asarray(table[c], dtype=float) for c in cols], axis=1)
+    out = sys.stdout
+    out.write(",".join(cols) + "\n")
+    for r in rows:
+        out.write(",".join(f"{v:.4f}" for v in r) + "\n")
+    return 0
+
+
+def run_params(args) -> int:
+    from coexos_id.model import params
+    if args.list:
+        for n in params.flat_names():
+            print(f"{n}\t{params.unit_of(n)}")
+        return 0
+    if args.check:
+        params.load(args.check)
+        print(f"{args.check}: ok ({len(params.flat_names())} parameters)")
+        return 0
+    params.save(params.default_params(), args.defaults, overwrite=args.overwrite)
+    print(f"wrote {args.defaults}")
+    return 0
+
+
+def run_simulate(args) -> int:
+    from coexos_id import jaxsetup
+    jaxsetup.configure(x64=args.x64)
+    from coexos_id.cli.errors import UserError
+    from coexos_id.data import trialio
+    from coexos_id.experiments import protocol
+    from coexos_id.experiments import simulate as experiments
+    from coexos_id.model import params
+    if args.out.exists() and not args.overwrite:
+        raise UserError(f"{args.out} exists; pass --overwrite to replace it")
+    if args.released and args.experiment != "IV":
+        raise UserError("--released applies to Experiment IV only")
+    p = params.load(args.params) if args.params else params.default_params()
+    try:
+        spec = protocol.experiment(args.experiment, args.plane, args.elbow,
+                                   released=True if args.released else None, speed_deg_s=args.speed)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    print(f"simulating Experiment {spec.experiment}: plane {spec.plane_deg:g} deg, elbow {spec.elbow_deg:g} deg, "
+          f"locked {list(spec.locked) or 'none'}, strapped {list(spec.strapped)} ...", file=sys.stderr)
+    sim, traj, phase = experiments.simulate(spec, p, side=args.side)
+    cols = experiments.trial_columns(sim, traj)
+    meta = experiments.trial_meta(spec, sim, source="coexos-id simulate",
+                                  params_file=str(args.params) if args.params else "defaults")
+    trialio.write_trial(args.out, cols, meta, overwrite=args.overwrite)
+    for line in experiments.summarize(sim, traj, phase).lines():
+        print(line)
+    print(f"wrote {args.out} ({traj.time_s.size} samples at {1 / sim.log_dt:g} Hz)")
+    return 0
+
+
+def run_demo(args) -> int:
+    from coexos_id import demo
+    return demo.run(args.out, args.participant, args.control_seconds)

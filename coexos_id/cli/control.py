@@ -1,0 +1,261 @@
+"""Subcommands of the controller: control, sim-device, import-can."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import sys
+from pathlib import Path
+
+
+def _spec_args(p: argparse.ArgumentParser) -> None:
+    from coexos_id.experiments import protocol
+    g = p.add_argument_group("task (the paper's protocol; also the trial's metadata)")
+    g.add_argument("--experiment", choices=protocol.EXPERIMENTS, default="IV")
+    g.add_argument("--plane", type=float, default=None, metavar="DEG", help="elevation plane (default 90)")
+    g.add_argument("--elbow", type=float, default=None, metavar="DEG", help="elbow angle alpha (180 = extended)")
+    g.add_argument("--released", action="store_true", help="Experiment IV with the passive joints released")
+    g.add_argument("--speed", type=float, default=15.0, metavar="DEG_S", help="mean elevation speed (15)")
+    g.add_argument("--spec-json", default=None, help=argparse.SUPPRESS)
+
+
+def _spec(args):
+    from coexos_id.cli.errors import UserError
+    from coexos_id.experiments import protocol
+    if args.spec_json:
+        d = json.loads(args.spec_json)
+        d["locked"], d["strapped"] = tuple(d["locked"]), tuple(d["strapped"])
+        return protocol.TrialSpec(**d)
+    if args.released and args.experiment != "IV":
+        raise UserError("--released applies to Experiment IV only")
+    try:
+        return protocol.experiment(args.experiment, args.plane, args.elbow,
+                                   released=True if args.released else None, speed_deg_s=args.speed)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
+def _sim_args(g) -> None:
+    from coexos_id.control.profile import PARTICIPANTS
+    g.add_argument("--participant", choices=PARTICIPANTS, default=None,
+                   help="simulated participant: relaxed (the device carries the arm), active (moves along the "
+                        "task, holding the humerus's orientation stiffly) or adapting (active, but stiff only about "
+                        "the task's elevation axis); default relaxed in passive mode, active otherwise")
+    g.add_argument("--effort", type=float, default=1.0, metavar="F",
+                   help="active participant's strength, fraction of their own arm's weight they carry (1)")
+    g.add_argument("--fault", action="append", default=[], metavar="KIND@T[:ARG][/DUR]",
+                   help="inject a fault at T s of SYNC time: frame_loss@T:P, delay@T:S, drive_fault@T:R2, emcy@T:R2, "
+                        "heartbeat_stop@T:R4, encoder_spike@T:R2[=RAD], bus_off@T, estop@T (repeatable)")
+    g.add_argument("--seed", type=int, default=0)
+
+
+def _faults(texts):
+    from coexos_id.cli.errors import UserError
+    from coexos_id.control.simdevice import FaultSpec
+    try:
+        return tuple(FaultSpec.parse(t) for t in texts)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
+def _bus_options(items):
+    from coexos_id.cli.errors import UserError
+    out = []
+    for it in items:
+        key, sep, value = it.partition("=")
+        if not sep or not key:
+            raise UserError(f"--bus-option {it!r}: expected KEY=VALUE")
+        try:
+            value = json.loads(value)
+        except json.JSONDecodeError:
+            pass
+        out.append((key, value))
+    return tuple(out)
+
+
+def register(sub) -> None:
+    from coexos_id.control.profile import DEFAULT_PROFILE, MODES
+
+    p = sub.add_parser("control", help="run the compensating controller on the device (or the simulated device)",
+                       description="Every run writes OUT/bus.blf, OUT/trial.parquet (fit data), "
+                                   "OUT/control_log.parquet and OUT/summary.json.  Exit status 0: clean session; "
+                                   "2: refused (bad input, profile, bus or nodes); 3: the session ended on a "
+                                   "safety event (listed, and in summary.json).")
+    p.add_argument("--params", type=Path, default=None, metavar="FILE.json",
+                   help="identified parameters (coexos-id fit); default: the bundled defaults")
+    p.add_argument("--profile", type=Path, default=DEFAULT_PROFILE, metavar="FILE.toml", help="device profile")
+    p.add_argument("--mode", choices=MODES, default="passive")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="length of the run phase [s] (default: the task, passive/assist; required otherwise)")
+    p.add_argument("--interface", default="socketcan", help="python-can interface of the device (socketcan)")
+    p.add_argument("--channel", default="can0", help="python-can channel (can0)")
+    p.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra python-can argument, e.g. --bus-option fd=false (repeatable)")
+    p.add_argument("--sync-hz", type=float, default=None, metavar="HZ", help="control rate (profile's sync_hz)")
+    p.add_argument("--side", choices=("right", "left"), default="right")
+    p.add_argument("--no-feedforward", action="store_true",
+                   help="disable the model feed-forward (uncompensated baseline: PD only / zero torque)")
+    p.add_argument("--out", type=Path, default=Path("out/control"), metavar="DIR")
+    p.add_argument("--overwrite", action="store_true")
+    _spec_args(p)
+    g = p.add_argument_group("simulation")
+    g.add_argument("--sim", action="store_true", help="run against the simulated device instead of the bus")
+    g.add_argument("--lockstep", action="store_true",
+                   help="simulate in this process as fast as the CPU allows, each cycle waiting for the plant "
+                        "(deterministic; default: the plant runs in real time in its own process)")
+    g.add_argument("--plant-params", type=Path, default=None, metavar="FILE.json",
+                   help="the simulated device's true parameters (default: --params): model error on purpose")
+    _sim_args(g)
+    p.set_defaults(run=run_control)
+
+    p = sub.add_parser("sim-device", help="the simulated device: 5 CiA 402 drives + C-MuJoCo plant, real time, "
+                                          "served to other processes on 127.0.0.1 (socketcand protocol)")
+    p.add_argument("--params", type=Path, default=None, metavar="FILE.json", help="the plant's parameters")
+    p.add_argument("--profile", type=Path, default=DEFAULT_PROFILE, metavar="FILE.toml")
+    p.add_argument("--port", type=int, default=29536, help="TCP port on 127.0.0.1 (0: any free port)")
+    p.add_argument("--channel", default="coexos-sim", help="channel name clients open")
+    p.add_argument("--sync-hz", type=float, default=None, metavar="HZ",
+                   help="expected control rate (the device adopts the master's 0x1006 anyway)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--side", choices=("right", "left"), default="right")
+    p.add_argument("--sex", choices=("male", "female"), default="male", help=argparse.SUPPRESS)
+    p.add_argument("--plant", choices=("mujoco", "light"), default="mujoco",
+                   help="light: a cheap stand-in plant without physics, for timing the controller alone")
+    _spec_args(p)
+    _sim_args(p)
+    p.set_defaults(run=run_sim_device)
+
+    p = sub.add_parser("import-can", help="CAN log (BLF, ASC, candump -l) -> trial file, with the time offsets "
+                                          "between the streams")
+    p.add_argument("log", type=Path, metavar="LOG")
+    p.add_argument("--profile", type=Path, default=DEFAULT_PROFILE, metavar="FILE.toml",
+                   help="device profile whose PDO mapping and scaling decode the log")
+    p.add_argument("--out", type=Path, required=True, metavar="TRIAL.parquet")
+    p.add_argument("--passive-locked", action="store_true",
+                   help="P1-P3 were locked: d1-d3 = 0 when the log has no draw-wire frames")
+    p.add_argument("--max-gap", type=int, default=5, metavar="N",
+                   help="interpolate gaps of at most N samples (5)")
+    p.add_argument("--truncate", action="store_true", help="end the trial before a longer gap instead of failing")
+    p.add_argument("--sync-period", type=float, default=None, metavar="S",
+                   help="time samples as SYNC count x S instead of the time stamps (logs of `control --sim "
+                        "--lockstep`, whose stamps are wall clock of a simulation that does not run in real time)")
+    p.add_argument("--side", choices=("right", "left"), default="right")
+    p.add_argument("--overwrite", action="store_true")
+    _spec_args(p)
+    p.set_defaults(run=run_import_can)
+
+
+def run_control(args) -> int:
+    from coexos_id.cli.errors import UserError
+    from coexos_id.control.bus import MasterError
+    from coexos_id.control.profile import ProfileError
+    from coexos_id.control.session import SessionConfig, run_session
+    spec = _spec(args)
+    if args.mode in ("transparent", "resistance") and args.duration is None:
+        raise UserError(f"--mode {args.mode} follows the participant, not a reference: give --duration S")
+    if not args.sim and (args.lockstep or args.plant_params or args.fault or args.participant):
+        raise UserError("--lockstep, --plant-params, --fault and --participant need --sim")
+    participant = args.participant or ("relaxed" if args.mode == "passive" else "active")
+    cfg = SessionConfig(params_path=args.params, mode=args.mode, profile_path=args.profile, duration_s=args.duration,
+                        sim=args.sim, interface=args.interface, channel=args.channel,
+                        bus_kwargs=_bus_options(args.bus_option), sync_hz=args.sync_hz, spec=spec,
+                        participant=participant, effort=args.effort, faults=_faults(args.fault),
+                        plant_params_path=args.plant_params, out_dir=args.out, overwrite=args.overwrite,
+                        side=args.side, realtime=not args.lockstep, seed=args.seed,
+                        feedforward=not args.no_feedforward)
+    what = "simulated device" + (" (lock-step)" if args.lockstep else "") if args.sim else f"{args.interface}:{args.channel}"
+    print(f"control: mode {args.mode} on the {what}; Experiment {spec.experiment} "
+          f"({'released' if not spec.locked else 'locked ' + ','.join(spec.locked)}); Ctrl-C stops cleanly",
+          file=sys.stderr)
+
+    def on_ready(loop):
+        signal.signal(signal.SIGINT, lambda *_: loop.request_stop())
+        signal.signal(signal.SIGTERM, lambda *_: loop.request_stop())
+    try:
+        res = run_session(cfg, on_ready=on_ready)
+    except (MasterError, ProfileError) as e:
+        raise UserError(str(e)) from None
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    s = res.summary
+    for line in s["safety_events"]:
+        print(f"safety: {line}")
+    t = s["timing"]
+    if t.get("cycles") and args.lockstep:
+        print(f"ran {t['cycles']} cycles of {1e3 / s['sync_hz']:g} ms in lock-step (simulated time, no deadlines)")
+    elif t.get("cycles"):
+        print(f"ran {t['cycles']} cycles at {s['sync_hz']:g} Hz: compute p50 {t['compute_p50_us']:.0f} us, "
+              f"p99 {t['compute_p99_us']:.0f} us, {t['deadline_misses']} deadline misses, {t['stale_cycles']} stale")
+    if s.get("refused"):
+        print(f"refused to start: {s['refused']}")
+    if s.get("bus_log_dropped"):
+        print(f"warning: {s['bus_log_dropped']} frames could not be written to bus.blf: {s['bus_log_errors'][:2]}")
+    if args.sim and not args.lockstep and any(k in " ".join(s["safety_events"][:3]) for k in
+                                              ("stale feedback", "heartbeat lost", "overrun")):
+        print("hint: the simulated device fell behind real time (its plant steps C MuJoCo with the physics' "
+              "force function; the CPU is too busy); --lockstep runs the same simulation deterministically")
+    tr = s.get("trial", {})
+    print(f"wrote {res.out_dir}/bus.blf, control_log.parquet, summary.json"
+          + (f", trial.parquet ({tr['samples']} samples)" if "samples" in tr else f" (no trial: {tr.get('error', 'not enabled')})"))
+    return 0 if not s["safety_events"] else 3
+
+
+def run_sim_device(args) -> int:
+    from coexos_id import jaxsetup
+    jaxsetup.configure(x64=True)
+    from coexos_id.cli.errors import UserError
+    from coexos_id.control.profile import ProfileError, load_profile
+    from coexos_id.control.session import serve_sim_device
+    from coexos_id.model import params as params_lib
+    if args.port != 0 and not 1024 <= args.port <= 65535:
+        raise UserError("--port must be 0 or 1024-65535")
+    if args.plant == "light":
+        args.participant = None
+    try:
+        profile = load_profile(args.profile, real_bus=False)
+        if args.sync_hz is not None:
+            profile = profile.with_sync_hz(args.sync_hz)
+    except ProfileError as e:
+        raise UserError(str(e)) from None
+    p = params_lib.load(args.params) if args.params else params_lib.default_params()
+    spec = _spec(args)
+    participant = args.participant or "relaxed"
+    try:
+        dev = serve_sim_device(profile, p, spec, port=args.port, channel=args.channel, participant=participant,
+                               effort=args.effort, faults=_faults(args.fault), side=args.side, sex=args.sex,
+                               seed=args.seed, duration_s=args.duration, stop_on_stdin_eof=not sys.stdin.isatty(),
+                               plant=args.plant)
+    except OSError as e:
+        raise UserError(f"cannot serve on 127.0.0.1:{args.port}: {e}") from None
+    print(f"sim-device: handled {dev.sync_count} SYNC frames", file=sys.stderr)
+    return 0
+
+
+def run_import_can(args) -> int:
+    from coexos_id.cli.errors import UserError
+    from coexos_id.control import canlog
+    from coexos_id.control.profile import ProfileError, load_profile
+    from coexos_id.data import trialio
+    if args.out.exists() and not args.overwrite:
+        raise UserError(f"{args.out} exists; pass --overwrite to replace it")
+    try:
+        profile = load_profile(args.profile, real_bus=False)
+    except ProfileError as e:
+        raise UserError(str(e)) from None
+    spec = _spec(args)
+    meta = {"experiment": spec.experiment, "plane_deg": spec.plane_deg, "elbow_deg": spec.elbow_deg,
+            "locked": list(spec.locked), "strapped": list(spec.strapped), "side": args.side,
+            "protocol": dataclasses.asdict(spec)}
+    try:
+        imp = canlog.import_can_log(args.log, profile, max_gap_samples=args.max_gap,
+                                    on_gap="truncate" if args.truncate else "error",
+                                    passive_locked=args.passive_locked, meta=meta, sync_period_s=args.sync_period)
+    except canlog.CanLogError as e:
+        raise UserError(str(e)) from None
+    trialio.write_trial(args.out, imp.columns, imp.meta, overwrite=args.overwrite)
+    for line in imp.lines():
+        print(line)
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,64 @@
+"""``coexos-id fit``: identify the model from a dataset (cohort, or a new patient with --prior)."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("fit", help="identify springs, friction, tissue hysteresis from a dataset")
+    p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset directory (manifest.json + trials)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results: params.json, report/, MJCF")
+    p.add_argument("--config", type=Path, default=None, metavar="FIT.toml", help="fit recipe (fit/*.toml)")
+    p.add_argument("--prior", type=Path, default=None, metavar="PARAMS.json",
+                   help="a cohort fit: fix its device parameters, fit only the participant (new patient)")
+    p.add_argument("--participant", action="append", default=None, metavar="ID",
+                   help="fit only these participants' trials (repeatable)")
+    p.add_argument("--max-iterations", type=int, default=None)
+    p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.json")
+    p.add_argument("--overwrite", action="store_true", help="replace existing results in DIR")
+    p.set_defaults(run=run_fit)
+
+
+def run_fit(args) -> int:
+    import dataclasses
+
+    from coexos_id import jaxsetup
+    from coexos_id.cli.errors import UserError
+    from coexos_id.identify.run import FitConfig, FitError
+    cfg = FitConfig.load(args.config) if args.config else FitConfig()
+    if args.max_iterations is not None:
+        cfg = dataclasses.replace(cfg, max_iterations=args.max_iterations)
+    jaxsetup.configure(x64=cfg.x64)
+    from coexos_id.data import datasets
+    from coexos_id.identify import run as fitting
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    if (args.out / "params.json").exists() and not (args.overwrite or args.resume):
+        raise UserError(f"{args.out / 'params.json'} exists; pass --overwrite (or --resume) or choose another --out")
+    ds = datasets.load(args.dataset)
+    trials = fitting.raw_trials_from_dataset(ds)
+    if args.participant:
+        known = {t.participant for t in trials}
+        missing = sorted(set(args.participant) - known)
+        if missing:
+            raise UserError(f"{args.dataset}: no trials for participant(s) {missing}; the dataset has {sorted(known)}")
+        trials = [t for t in trials if t.participant in args.participant]
+    prior, prior_std = None, None
+    try:
+        if args.prior:
+            prior, prior_std = fitting.load_prior(args.prior)
+        result = fitting.run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=prior is not None,
+                                 checkpoint=args.out / "checkpoint.json", resume=args.resume)
+    except FitError as e:
+        raise UserError(str(e)) from None
+    paths = fitting.write_results(result, cfg, args.out, overwrite=True)
+    print(f"fit: {len(trials)} trial(s), {result.layout.size} parameters, {result.iterations} iteration(s), "
+          f"{'converged' if result.converged else 'iteration limit reached'} in {result.wall_time_s:.0f} s")
+    print("residual RMS: " + ", ".join(f"{k} {v:.3g}" for k, v in result.residual_rms.items()))
+    for w in result.identifiability:
+        print("weakly identified: " + " + ".join(f"{v:+.2f} {n}" for n, v in w["combination"]))
+    for what, path in paths.items():
+        print(f"{what}: {path}")
+    return 0

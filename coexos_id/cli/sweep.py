@@ -1,0 +1,114 @@
+"""Subcommands ``sweep`` and ``plot-sweep``: thin wrappers over :mod:`coexos_id.sweep.run`."""
+
+from __future__ import annotations
+
+import sys
+import tomllib
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sweep", help="batch-simulate a parameter sweep (TOML) on every local device",
+                       description="Run the sweep described by CONFIG (see fit/sweeps/*.toml) into DIR: "
+                                   "DIR/results.parquet, one row per sample (parameters and metrics).")
+    p.add_argument("config", type=Path, metavar="CONFIG.toml")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--overwrite", action="store_true", help="delete a sweep already in DIR and start again")
+    g.add_argument("--resume", action="store_true",
+                   help="continue the sweep in DIR, skipping finished chunks (starts one if DIR has none)")
+    p.add_argument("--chunk-size", type=int, default=None, metavar="N",
+                   help="samples per compiled call, all devices together (default: run.chunk_size)")
+    p.add_argument("--devices", type=int, default=None, metavar="N", help="use the first N devices (default all)")
+    p.add_argument("--check", action="store_true",
+                   help="check the configuration and print the plan (chunks, memory); compute nothing")
+    p.add_argument("--distributed", action="store_true",
+                   help="multi-host: call jax.distributed.initialize() first (see coexos_id/sweep/run.py)")
+    p.set_defaults(run=run_sweep_cmd)
+
+    p = sub.add_parser("plot-sweep", help="sensitivity plots of a finished sweep",
+                       description="Spearman sensitivity matrix (CSV + PNG), metric-vs-parameter scatter and "
+                                   "pairwise heat maps of the mean metric.")
+    p.add_argument("dir", type=Path, metavar="DIR", help="a sweep directory (or its results.parquet)")
+    p.add_argument("--out", type=Path, default=None, metavar="PLOTDIR", help="default DIR/plots")
+    p.add_argument("--metrics", nargs="+", default=None, metavar="COLUMN",
+                   help="metric columns, e.g. I.d3_max_m (default: headline metrics that vary)")
+    p.add_argument("--params", nargs="+", default=None, metavar="NAME", help="parameter columns (default all)")
+    p.add_argument("--bins", type=int, default=12, help="heat-map bins per axis (12)")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(run=run_plot_cmd)
+
+
+def _peek_x64(path: Path) -> bool:
+    """``run.x64`` of a config, read before JAX starts (errors are reported by the full check)."""
+    try:
+        v = tomllib.loads(path.read_text()).get("run", {}).get("x64", False)
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError, AttributeError):
+        return False
+    return v is True
+
+
+def run_sweep_cmd(args) -> int:
+    from coexos_id.cli.errors import UserError
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise UserError("--chunk-size must be >= 1")
+    if args.distributed:
+        import jax
+        jax.distributed.initialize()
+    from coexos_id import jaxsetup
+    jaxsetup.configure(x64=_peek_x64(args.config))
+    import jax
+
+    from coexos_id.sweep import run as sweep
+    try:
+        cfg = sweep.load_config(args.config)
+        devices = jax.devices()
+        if args.devices is not None:
+            if not 1 <= args.devices <= len(devices):
+                raise UserError(f"--devices {args.devices}: {len(devices)} device(s) available")
+            devices = devices[: args.devices]
+        if args.check:
+            problem = sweep.build_problem(cfg)
+            n = sweep.n_total(cfg)
+            pl = sweep.plan(problem, n, devices, args.chunk_size,
+                            key="--chunk-size" if args.chunk_size is not None else "run.chunk_size")
+            print(f"{cfg.source}: ok. {n} samples x {len(cfg.experiments)} experiment(s), "
+                  f"{problem.steps_per_sample} simulation steps per sample")
+            print(f"plan: {pl.n_chunks} chunk(s) of {pl.chunk_size} samples on {pl.n_devices} device(s) "
+                  f"({pl.per_device} per device); about {pl.bytes_per_sample / 2**20:.3g} MiB per sample, "
+                  f"{pl.usable_bytes_per_device / 2**30:.3g} GiB usable per device ({pl.memory_source})")
+            return 0
+        mode = "resume" if args.resume else "overwrite" if args.overwrite else "new"
+        print(f"sweep {cfg.name!r}: {sweep.n_total(cfg)} samples, {len(cfg.experiments)} experiment(s), "
+              f"{len(devices)} device(s) ({devices[0].platform}); compiling ...", file=sys.stderr, flush=True)
+        res = sweep.run_sweep(cfg, args.out, mode=mode, devices=devices, chunk_size=args.chunk_size)
+    except sweep.SweepConfigError as e:
+        raise UserError(str(e)) from None
+    if jax.process_index() == 0:
+        n = res.plan.n_samples
+        rate = f", {res.samples_per_s:,.1f} samples/s" if res.computed_chunks else ""
+        print(f"wrote {res.table} ({n} samples); computed {len(res.computed_chunks)} chunk(s), "
+              f"skipped {len(res.skipped_chunks)} finished{rate}")
+    return 0
+
+
+def run_plot_cmd(args) -> int:
+    from coexos_id.cli.errors import UserError
+    from coexos_id.sweep import plots as sweep_plot
+    from coexos_id.sweep import run as sweep
+    if args.bins < 1:
+        raise UserError("--bins must be >= 1")
+    try:
+        table, meta = sweep.read_results(args.dir)
+    except sweep.SweepConfigError as e:
+        raise UserError(str(e)) from None
+    base = args.dir if args.dir.is_dir() else args.dir.parent
+    out = args.out or base / "plots"
+    try:
+        files = sweep_plot.plot_all(table, meta, out, metrics=args.metrics, params=args.params, bins=args.bins,
+                                    overwrite=args.overwrite)
+    except (KeyError, ValueError) as e:
+        raise UserError(str(e).strip("'\"")) from None
+    for f in files:
+        print(f"wrote {f}")
+    return 0

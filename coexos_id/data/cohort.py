@@ -1,0 +1,528 @@
+"""Synthetic cohorts: the paper's protocol for N participants with known true parameters.
+
+``simulate_cohort(config, out)`` writes ``out/dataset/`` (a dataset in the
+``datasets/README.md`` schema) and, apart from it, ``out/truth.json`` with the
+parameters the data were made with, so a fit can be scored against them.
+
+Randomness: one ``numpy.random.SeedSequence(seed, spawn_key=...)`` per
+purpose -- ``(0,)`` the device, ``(1, k, 0)`` participant ``k``'s body and
+tissue, ``(1, k, 1 + j)`` the sensors of its trial ``j``.  Participant ``k`` is
+therefore the same person whatever the cohort size, and the same seed gives
+the same bytes (on the same JAX backend and batching mode: XLA programs for CPU
+and GPU round differently).
+
+Priors (``PRIORS`` below; ``datasets/README.md`` has the table with sources).
+Every prior is centred on ``params.default_params()`` for the participant's
+stature, mass and sex; multiplicative spreads are log-normal (``sd`` of the
+log), additive ones normal.  Values are clipped into the parameters' physical
+bounds.  Anthropometrics: stature normal around 1.77 m (sd 0.065 m), body mass
+from a log-normal BMI around the paper's mean (72 kg at 1.77 m, sd of the log
+0.10) -- the paper's cohort of 20 healthy adults (§3.1).  The manifest
+records what a lab would measure (stature, mass, segment lengths, l0, strap
+positions) with the measurement errors of ``MeasurementError``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+import types
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from coexos_id.data import datasets, trialio
+from coexos_id.experiments import protocol, sensors
+from coexos_id.model import names
+from coexos_id.model.anthropometry import REFERENCE_HEIGHT_M, REFERENCE_WEIGHT_KG
+
+TRUTH = "truth.json"
+DATASET_DIR = "dataset"
+TRUTH_FORMAT = "coexos-id/cohort-truth"
+TRUTH_VERSION = 1
+SOURCE = "coexos-id simulate-cohort"
+
+
+# ---------------------------------------------------------------------------
+# Priors
+
+@dataclasses.dataclass(frozen=True)
+class Prior:
+    """Spread of one group of flat parameters around the defaults.
+
+    ``kind``: ``"lognormal"`` (value * exp(N(0, sd))), ``"normal"`` (value +
+    N(0, sd), in the parameter's SI unit) or ``"fixed"``.  ``pattern`` is a
+    regular expression on the flat name; the first matching prior applies.
+    """
+    pattern: str
+    kind: str
+    sd: float
+    why: str
+
+
+# Device: drawn once per cohort (one machine).
+DEVICE_PRIORS = (
+    Prior(r"^sliders\.\w+\.stiffness_n_per_m$", "lognormal", 0.10, "spring-rate tolerance of stock springs, +-10 %"),
+    Prior(r"^sliders\.\w+\.preload_n$", "normal", 1.0, "assembly preload, +-1 N"),
+    Prior(r"^sliders\.\w+\.(coulomb_n|stribeck_n)$", "lognormal", 0.30, "linear-guide friction varies with "
+                                                                          "preload and lubrication"),
+    Prior(r"^sliders\.\w+\.viscous_n_s_per_m$", "lognormal", 0.30, "lubricant viscosity"),
+    Prior(r"^drives\.\w+\.(coulomb_nm|stribeck_nm|viscous_nm_s_per_rad)$", "lognormal", 0.25, "harmonic-drive friction "
+                                                                                   "varies unit to unit"),
+    Prior(r"^drives\.\w+\.armature_kg_m2$", "fixed", 0.0, "datasheet rotor inertia (not identified)"),
+    Prior(r"^drives\.R2\.balance_r2_nm$", "lognormal", 0.15, "balance-spring setting"),
+)
+# Participant: drawn per person.  Tissue banks get a common factor per cuff
+# (people differ in tissue stiffness) times a small factor per element.
+PARTICIPANT_PRIORS = (
+    Prior(r"^tissue\.\w+\.hysteresis_\w+$", "lognormal", 0.15, "per element, on top of a per-cuff factor "
+                                                               "(TISSUE_SCALE_SD)"),
+    Prior(r"^tissue\.\w+\.(elastic|viscous)_n(_s)?_per_m$", "lognormal", 0.30, "soft-tissue stiffness and "
+                                                                                "damping differ between people"),
+    Prior(r"^tissue\.\w+\.radial_stiffness_n_per_m$", "lognormal", 0.20, "2.1-4.5 N/mm reported (DESIGN §4)"),
+    Prior(r"^tissue\.\w+\.(radial_damping|rotational_damping)_\w+$", "lognormal", 0.30, "tissue damping"),
+    Prior(r"^tissue\.\w+\.(torsion|tilt)_nm_per_rad$", "lognormal", 0.25, "0.03 N*m/deg reported (DESIGN §4)"),
+    Prior(r"^shoulder\.l0_m$", "lognormal", 0.05, "|SG| scales with stature (set below), +-5 % between people"),
+    Prior(r"^shoulder\.girdle_\w+$", "lognormal", 0.30, "shoulder-girdle stiffness and damping"),
+    Prior(r"^arm\.\w+_length_m$", "lognormal", 0.03, "segment length beyond stature scaling (de Leva: ~3 %)"),
+    Prior(r"^arm\.\w+_mass_kg$", "lognormal", 0.05, "segment mass beyond de Leva's fractions"),
+    Prior(r"^geometry\.d0_m$", "normal", 0.003, "lifting-column set-up of d0 = 30 mm, +-3 mm"),
+    Prior(r"^geometry\.\w+_strap_m$", "normal", 0.008, "strap placement, +-8 mm"),
+)
+PRIORS = DEVICE_PRIORS + PARTICIPANT_PRIORS
+TISSUE_SCALE_SD = 0.30          # per-cuff common factor of the hysteresis bank (log sd)
+HEIGHT_MEAN_M, HEIGHT_SD_M = REFERENCE_HEIGHT_M, 0.065
+BMI_MEDIAN = REFERENCE_WEIGHT_KG / REFERENCE_HEIGHT_M ** 2
+BMI_LOG_SD = 0.10
+HEIGHT_RANGE_M = (1.55, 2.00)
+FEMALE_HEIGHT_RATIO = 0.93      # typical female/male stature ratio, for mixed cohorts
+
+
+@dataclasses.dataclass(frozen=True)
+class MeasurementError:
+    """Errors of what the lab measures and writes into the manifest (sd, SI)."""
+    height_sd_m: float = 0.005
+    weight_sd_kg: float = 0.3
+    length_sd_m: float = 0.005      # segment lengths between bony landmarks, tape measure
+    l0_sd_m: float = 0.005          # motion capture of the shoulder girdle (paper §3.1)
+    setup_sd_m: float = 0.002       # d0 and strap positions
+
+    @staticmethod
+    def exact() -> "MeasurementError":
+        return MeasurementError(0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+# ---------------------------------------------------------------------------
+# Protocol
+
+@dataclasses.dataclass(frozen=True)
+class TrialPlan:
+    """One trial of the protocol: ``protocol.experiment(experiment, **kwargs)``."""
+    suffix: str
+    experiment: str
+    plane_deg: float | None = None
+    elbow_deg: float | None = None
+    released: bool | None = None
+    strapped: tuple[str, ...] | None = None
+
+
+# Paper §4: I at 90 deg; II at 0, 45, 90 deg; III at 90 deg for several elbow
+# angles (the paper does not list them: 150, 120, 90 deg here); IV unloaded,
+# locked and released at 90 deg, alpha = 180 deg.
+PAPER_PROTOCOL = (
+    TrialPlan("I_p90", "I", plane_deg=90.0),
+    TrialPlan("II_p0", "II", plane_deg=0.0),
+    TrialPlan("II_p45", "II", plane_deg=45.0),
+    TrialPlan("II_p90", "II", plane_deg=90.0),
+    TrialPlan("III_a150", "III", elbow_deg=150.0),
+    TrialPlan("III_a120", "III", elbow_deg=120.0),
+    TrialPlan("III_a90", "III", elbow_deg=90.0),
+    TrialPlan("IV_unloaded", "IV", strapped=()),
+    TrialPlan("IV_locked", "IV", released=False),
+    TrialPlan("IV_released", "IV", released=True),
+)
+PROTOCOLS = {"paper": PAPER_PROTOCOL,
+             "short": (PAPER_PROTOCOL[0], PAPER_PROTOCOL[3], PAPER_PROTOCOL[5], *PAPER_PROTOCOL[7:])}
+
+
+@dataclasses.dataclass(frozen=True)
+class CohortConfig:
+    participants: int = 3
+    seed: int = 0
+    sample_rate_hz: float = 100.0
+    protocol: tuple[TrialPlan, ...] = PAPER_PROTOCOL
+    speed_deg_s: float = 30.0       # mean elevation speed; the paper's is not stated (protocol.py: 15)
+    settle_s: float = 0.5
+    hold_s: float = 0.5
+    phi_peak_deg: float = 120.0
+    female_fraction: float = 0.0    # the paper's cohort: 177 cm / 72 kg mean, sex not reported
+    side: str = "right"             # the paper strapped the right arm of every participant
+    sensors: sensors.SensorModel = sensors.SensorModel()
+    measurement: MeasurementError = MeasurementError()
+    name: str = "synthetic cohort"
+
+    def __post_init__(self):
+        if not 1 <= self.participants <= 999:
+            raise ValueError(f"participants = {self.participants}: give 1-999")
+        if self.seed < 0:
+            raise ValueError(f"seed = {self.seed} must be >= 0")
+        if not 1.0 <= self.sample_rate_hz <= 1000.0:
+            raise ValueError(f"sample_rate_hz = {self.sample_rate_hz}: the simulation logs at 1 kHz; give 1-1000 Hz")
+        if not 0.0 <= self.female_fraction <= 1.0:
+            raise ValueError("female_fraction must be in [0, 1]")
+        if self.side not in datasets.SIDES:
+            raise ValueError(f"side must be one of {datasets.SIDES}")
+        if not self.protocol:
+            raise ValueError("the protocol has no trials")
+
+    def spec(self, plan: TrialPlan) -> protocol.TrialSpec:
+        kw = {k: v for k, v in (("plane_deg", plan.plane_deg), ("elbow_deg", plan.elbow_deg),
+                                ("released", plan.released)) if v is not None}
+        if plan.strapped is not None:
+            kw["strapped"] = plan.strapped
+        return protocol.experiment(plan.experiment, speed_deg_s=self.speed_deg_s, settle_s=self.settle_s,
+                                   hold_s=self.hold_s, phi_peak_deg=self.phi_peak_deg, **kw)
+
+    def describe(self) -> dict:
+        return {"participants": self.participants, "seed": self.seed, "sample_rate_hz": self.sample_rate_hz,
+                "protocol": [dataclasses.asdict(p) for p in self.protocol], "speed_deg_s": self.speed_deg_s,
+                "settle_s": self.settle_s, "hold_s": self.hold_s, "phi_peak_deg": self.phi_peak_deg,
+                "female_fraction": self.female_fraction, "side": self.side,
+                "sensors": dataclasses.asdict(self.sensors), "measurement": dataclasses.asdict(self.measurement)}
+
+
+# ---------------------------------------------------------------------------
+# Drawing participants (pure given a Generator)
+
+def _rng(seed: int, *key: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=key)))
+
+
+def _prior_for(name: str, priors) -> Prior | None:
+    for pr in priors:
+        if re.match(pr.pattern, name):
+            return pr
+    return None
+
+
+def _perturb(values: dict[str, float], names_: list[str], priors, rng: np.random.Generator) -> dict[str, float]:
+    """Draw every name in ``names_`` (in order) from its prior around ``values``."""
+    out = {}
+    for n in names_:
+        pr = _prior_for(n, priors)
+        if pr is None:
+            raise KeyError(f"no prior covers parameter {n!r}; add one to cohort.PRIORS")
+        z = rng.standard_normal()          # always drawn, so adding a prior keeps the other draws
+        v = values[n]
+        if pr.kind == "lognormal":
+            v = v * math.exp(pr.sd * z)
+        elif pr.kind == "normal":
+            v = v + pr.sd * z
+        out[n] = v
+    return out
+
+
+def device_names() -> list[str]:
+    """Flat names of the device's parameters (shared by all participants of a cohort)."""
+    return list(_split_names()[0])
+
+
+def participant_names() -> list[str]:
+    """Flat names of a participant's parameters."""
+    return list(_split_names()[1])
+
+
+@functools.lru_cache(maxsize=1)
+def _split_names() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    from coexos_id.model import params
+    prefixes = tuple(f"{f.name}." for f in dataclasses.fields(params.DeviceParams))
+    flat = params.flat_names()
+    return tuple(n for n in flat if n.startswith(prefixes)), tuple(n for n in flat if not n.startswith(prefixes))
+
+
+def _clip_to_bounds(flat: dict[str, float]) -> dict[str, float]:
+    lo_hi = {n: datasets._param_range(n) for n in flat}   # noqa: SLF001 -- the bounds' one reader
+    return {n: float(min(max(v, lo_hi[n][0]), lo_hi[n][1])) for n, v in flat.items()}
+
+
+def draw_device(rng: np.random.Generator) -> dict[str, float]:
+    """True device parameters {flat name: value} for one cohort."""
+    from coexos_id.model import params
+    base = params.to_flat(params.default_params())
+    return _clip_to_bounds(_perturb(base, device_names(), DEVICE_PRIORS, rng))
+
+
+@dataclasses.dataclass(frozen=True)
+class DrawnParticipant:
+    id: str
+    sex: str
+    side: str
+    height_m: float                 # true
+    weight_kg: float                # true
+    parameters: dict[str, float]    # true participant parameters (flat names)
+    info: datasets.ParticipantInfo  # what the lab measured (manifest)
+
+
+def draw_participant(rng: np.random.Generator, pid: str, cfg: CohortConfig) -> DrawnParticipant:
+    """One participant: anthropometrics, true parameters and the measured values. Pure given ``rng``."""
+    from coexos_id.model import params
+    sex = "female" if rng.uniform() < cfg.female_fraction else "male"
+    h_mean = HEIGHT_MEAN_M * (FEMALE_HEIGHT_RATIO if sex == "female" else 1.0)
+    height = float(np.clip(rng.normal(h_mean, HEIGHT_SD_M), *HEIGHT_RANGE_M))
+    bmi = BMI_MEDIAN * math.exp(BMI_LOG_SD * rng.standard_normal())
+    weight = float(bmi * height ** 2)
+    l0 = 0.18 * height / REFERENCE_HEIGHT_M            # paper: l0 = 180 mm at the mean stature
+    base = params.to_flat(params.default_params(height, weight, sex, l0))
+    tissue_scale = {c: math.exp(TISSUE_SCALE_SD * rng.standard_normal()) for c in names.CUFFS}
+    for n in base:
+        m = re.match(r"^tissue\.(\w+)\.hysteresis_", n)
+        if m:
+            base[n] *= tissue_scale[m.group(1)]
+    true = _perturb(base, participant_names(), PARTICIPANT_PRIORS, rng)
+    # the forearm strap sits at a fraction of the forearm: keep it on the drawn forearm
+    true["geometry.forearm_strap_m"] += true["arm.forearm_length_m"] - base["arm.forearm_length_m"]
+    true = _clip_to_bounds(true)
+    me = cfg.measurement
+    meas = lambda v, sd, nd: round(float(v + (rng.normal(0.0, sd) if sd > 0 else 0.0)), nd)
+    info = datasets.ParticipantInfo(
+        id=pid, side=cfg.side, sex=sex, height_m=meas(height, me.height_sd_m, 3),
+        weight_kg=meas(weight, me.weight_sd_kg, 1), l0_m=meas(true["shoulder.l0_m"], me.l0_sd_m, 3),
+        upper_arm_length_m=meas(true["arm.upper_arm_length_m"], me.length_sd_m, 3),
+        forearm_length_m=meas(true["arm.forearm_length_m"], me.length_sd_m, 3),
+        hand_length_m=meas(true["arm.hand_length_m"], me.length_sd_m, 3),
+        d0_m=meas(true["geometry.d0_m"], me.setup_sd_m, 3),
+        upper_arm_strap_m=meas(true["geometry.upper_arm_strap_m"], me.setup_sd_m, 3),
+        forearm_strap_m=meas(true["geometry.forearm_strap_m"], me.setup_sd_m, 3))
+    return DrawnParticipant(pid, sex, cfg.side, height, weight, true, info)
+
+
+def participant_id(k: int) -> str:
+    return f"P{k + 1:02d}"
+
+
+# ---------------------------------------------------------------------------
+# Simulation
+
+@functools.lru_cache(maxsize=8)
+def _batched_rollout(side: str, sex: str, substeps: int):
+    import jax
+
+    from coexos_id.experiments import simulate as experiments
+    sim = experiments.simulator(side, sex, substeps)
+    return jax.jit(jax.vmap(sim.rollout, in_axes=(0, None, None, None, None)))
+
+
+def _batch_mode(batch: str) -> str:
+    if batch != "auto":
+        return batch
+    import jax
+    # Measured (2-core CPU, float64): vmapping 10 rollouts ran ~5x slower than a loop and took
+    # ~6 min to compile; on a GPU the batch is what pays.
+    return "loop" if jax.default_backend() == "cpu" else "vmap"
+
+
+def _simulate_group(specs_by_plan, members: list[DrawnParticipant], device: dict[str, float], side: str, sex: str,
+                    batch: str, progress: Callable[[str], None], emit: Callable) -> None:
+    """Simulate participants of one (side, sex) at 1 kHz; ``emit(member, plan index, trajectory)`` each trial
+    as soon as it is done (trajectories are not kept: 1 kHz logs of a large cohort do not fit in memory)."""
+    import jax
+
+    from coexos_id.experiments import simulate as experiments
+    from coexos_id.model import params
+    from coexos_id.physics.forces import default_sim_config
+    cfg = default_sim_config()
+    plist = [params.from_flat({**device, **m.parameters}) for m in members]
+    sim = experiments.simulator(side, sex, 1)
+    for j, (plan, spec) in enumerate(specs_by_plan):
+        q, qd, _ = protocol.reference(spec, sim.dt)
+        if batch == "vmap":
+            t0 = time.perf_counter()
+            stacked = jax.tree.map(lambda *x: np.stack(x), *plist)
+            trajs = jax.tree.map(np.asarray, _batched_rollout(side, sex, 1)(stacked, spec.condition(), q, qd, cfg))
+            rows = [jax.tree.map(lambda a, i=i: a[i], trajs) for i in range(len(members))]
+            progress(f"  {plan.suffix}: {len(members)} x {q.shape[0]} steps in {time.perf_counter() - t0:.1f} s")
+        else:
+            rows = None
+        for i, m in enumerate(members):
+            if rows is None:
+                t0 = time.perf_counter()
+                traj = jax.tree.map(np.asarray, experiments.jitted_rollout(side, sex, 1)(
+                    plist[i], spec.condition(), q, qd, cfg))
+                progress(f"  {m.id} {plan.suffix}: {q.shape[0]} steps in {time.perf_counter() - t0:.1f} s")
+            else:
+                traj = rows[i]
+            if not np.isfinite(traj.qpos).all():
+                raise FloatingPointError(f"participant {m.id}, trial {plan.suffix}: the simulation diverged with "
+                                         f"the drawn parameters; try another --seed and report the seed")
+            emit(m, j, sim, traj)
+
+
+@dataclasses.dataclass(frozen=True)
+class CohortResult:
+    dataset: Path
+    truth: Path
+    n_trials: int
+    seconds: float
+
+
+def simulate_cohort(cfg: CohortConfig, out: str | os.PathLike, *, overwrite: bool = False, batch: str = "auto",
+                    progress: Callable[[str], None] | None = None) -> CohortResult:
+    """Draw, simulate, measure and write a cohort: ``out/dataset/`` + ``out/truth.json``.
+
+    Refuses to replace an existing ``out/dataset`` or ``out/truth.json`` unless
+    ``overwrite``; everything is written into a temporary folder beside them
+    first, validated, and moved into place at the end.  Simulates in the
+    precision JAX is configured for (the CLI: float64).
+    """
+    progress = progress or (lambda s: None)
+    out = Path(out)
+    targets = (out / DATASET_DIR, out / TRUTH)
+    existing = [p for p in targets if p.exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"{', '.join(map(str, existing))} exist(s); pass --overwrite to replace")
+    t_start = time.perf_counter()
+    device = draw_device(_rng(cfg.seed, 0))
+    members = [draw_participant(_rng(cfg.seed, 1, k, 0), participant_id(k), cfg) for k in range(cfg.participants)]
+    index = {m.id: k for k, m in enumerate(members)}
+    specs = [(plan, cfg.spec(plan)) for plan in cfg.protocol]
+    mode = _batch_mode(batch)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".cohort-"))
+    done: dict[tuple[int, int], tuple[datasets.TrialInfo, dict]] = {}
+
+    def emit(m: DrawnParticipant, j: int, sim, traj) -> None:
+        k = index[m.id]
+        plan, spec = specs[j]
+        tid = f"{m.id}_{plan.suffix}"
+        meas = _measure(sim, traj, cfg, _rng(cfg.seed, 1, k, 1 + j))
+        info = datasets.TrialInfo(
+            id=tid, participant=m.id, experiment=spec.experiment, plane_deg=spec.plane_deg,
+            elbow_deg=spec.elbow_deg, locked=spec.locked, strapped=spec.strapped,
+            sample_rate_hz=cfg.sample_rate_hz, file=f"trials/{tid}.parquet",
+            protocol=_frozen_dict({f: getattr(spec, f) for f in datasets.PROTOCOL_FIELDS}),
+            streams=types.MappingProxyType(_streams()))
+        trialio.write_trial(tmp / DATASET_DIR / info.file, _columns(meas), _file_meta(info, m, spec, cfg))
+        done[(k, j)] = (info, {
+            "delays_s": {s: meas.delays_s[s] for s in sensors.STREAMS},
+            "torque_bias_nm": dict(zip(names.ACTIVE_JOINTS, map(float, meas.torque_bias_nm))),
+            "draw_wire_gain": dict(zip(trialio.DISPLACEMENTS, map(float, meas.draw_wire_gain)))})
+
+    try:
+        for sex in sorted({m.sex for m in members}):
+            group = [m for m in members if m.sex == sex]
+            progress(f"simulating {len(group)} {sex} participant(s) x {len(specs)} trials ({mode}) ...")
+            _simulate_group(specs, group, device, cfg.side, sex, mode, progress, emit)
+        order = sorted(done)                      # participant, then protocol order
+        trials = tuple(done[key][0] for key in order)
+        truth_trials = {done[key][0].id: done[key][1] for key in order}
+        manifest = datasets.Manifest(tuple(m.info for m in members), trials, cfg.name,
+                                     f"made by `{SOURCE} --participants {cfg.participants} --seed {cfg.seed}`; "
+                                     f"true parameters in ../{TRUTH}")
+        datasets.write_manifest(tmp / DATASET_DIR, manifest)
+        _write_truth(tmp / TRUTH, cfg, device, members, truth_trials)
+        problems = datasets.validate(tmp / DATASET_DIR)
+        if problems:
+            raise RuntimeError("the generated dataset does not validate (a bug; please report):\n  "
+                               + "\n  ".join(map(str, problems[:20])))
+        if overwrite and targets[0].exists():
+            shutil.rmtree(targets[0])
+        os.replace(tmp / DATASET_DIR, targets[0])
+        os.replace(tmp / TRUTH, targets[1])
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return CohortResult(targets[0], targets[1], len(trials), time.perf_counter() - t_start)
+
+
+def _frozen_dict(d: dict):
+    return types.MappingProxyType({k: float(v) for k, v in d.items()})
+
+
+def stream_columns() -> dict[str, tuple[str, ...]]:
+    """Which columns of a simulated trial come through which acquisition stream."""
+    return {sensors.ENCODER: trialio.ANGLES + tuple(f"ref_{j}_rad" for j in names.ACTIVE_JOINTS),
+            sensors.TORQUE: trialio.TORQUES, sensors.DRAW_WIRE: trialio.DISPLACEMENTS}
+
+
+def _streams() -> dict[str, datasets.StreamInfo]:
+    """Streams of a simulated trial.  Their delays are not estimated: a simulated trial has no sync
+    channel, and the motion-model estimate is not reliable (datasets/README.md, "Time alignment");
+    the true delays are in truth.json."""
+    return {s: datasets.StreamInfo(cols) for s, cols in stream_columns().items()}
+
+
+def _measure(sim, traj, cfg: CohortConfig, rng: np.random.Generator) -> sensors.Measurement:
+    qa = traj.qpos[:, list(sim.idx.active_qpos)]
+    d = traj.qpos[:, list(sim.idx.slider_qpos)][:, :3]
+    return sensors.measure(traj.time_s, qa, traj.q_ref, traj.torque_sensor_nm, d, cfg.sample_rate_hz, rng,
+                           cfg.sensors)
+
+
+def _columns(m: sensors.Measurement) -> dict[str, np.ndarray]:
+    cols = {trialio.TIME: m.time_s}
+    for i, j in enumerate(names.ACTIVE_JOINTS):
+        cols[f"angle_{j}_rad"] = m.angles_rad[:, i]
+        cols[f"torque_{j}_nm"] = m.torques_nm[:, i]
+        cols[f"ref_{j}_rad"] = m.ref_rad[:, i]
+    for i, c in enumerate(trialio.DISPLACEMENTS):
+        cols[c] = m.d_m[:, i]
+    return cols
+
+
+def _file_meta(info: datasets.TrialInfo, m: DrawnParticipant, spec: protocol.TrialSpec, cfg: CohortConfig) -> dict:
+    return {"trial": info.id, "participant": m.id, "experiment": spec.experiment, "plane_deg": spec.plane_deg,
+            "elbow_deg": spec.elbow_deg, "locked": list(spec.locked), "strapped": list(spec.strapped),
+            "sample_rate_hz": cfg.sample_rate_hz, "side": m.side, "protocol": dataclasses.asdict(spec),
+            "source": SOURCE, "seed": cfg.seed}
+
+
+def _entries(flat: dict[str, float]) -> dict:
+    from coexos_id.model import params
+    return {n: {"value": v, "unit": params.unit_of(n)} for n, v in flat.items()}
+
+
+def _write_truth(path: Path, cfg: CohortConfig, device, members, trials) -> None:
+    from coexos_id.model import params
+    doc = {"format": TRUTH_FORMAT, "version": TRUTH_VERSION, "source": SOURCE, "generator": cfg.describe(),
+           "device": {"parameters": _entries(device)},
+           "participants": {m.id: {"sex": m.sex, "side": m.side, "height_m": m.height_m, "weight_kg": m.weight_kg,
+                                   "parameters": _entries(m.parameters)} for m in members},
+           "trials": trials}
+    params.write_json_atomic(path, doc)
+
+
+def load_truth(path: str | os.PathLike) -> dict:
+    """Read ``truth.json`` -> ``{participant id: Params}`` (device + participant parameters merged).
+
+    Every participant's set is checked like a parameter file (names, units, bounds).
+    """
+    from coexos_id.model import params
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise params.ParameterError(f"{path}: no such truth file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise params.ParameterError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != TRUTH_FORMAT:
+        raise params.ParameterError(f"{path}: not a cohort truth file (format {TRUTH_FORMAT!r})")
+    try:
+        dev = doc["device"]["parameters"]
+        parts = doc["participants"]
+        return {pid: params.parse_parameters({**dev, **entry["parameters"]}, f"{path} [{pid}]")
+                for pid, entry in parts.items()}
+    except (KeyError, TypeError):
+        raise params.ParameterError(f'{path}: expected "device": {{"parameters": ...}} and '
+                                    f'"participants": {{ID: {{"parameters": ...}}}}') from None
+
+
+def stderr_progress(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)

@@ -1,0 +1,1 @@
+"""The paper's experiments: protocol (Experiments I-IV), simulating them, sensor models."""

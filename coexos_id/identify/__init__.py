@@ -1,0 +1,1 @@
+"""Identification: residuals and Jacobians, the optimisers, uncertainty, multiple shooting, results, report."""

@@ -1,0 +1,530 @@
+"""The maths of identification: residuals, exact forward-mode Jacobians, Levenberg-Marquardt steps.
+
+Pure functions only; the loop, progress, checkpoints and files are in
+``fitting.py``.
+
+Problem layout
+--------------
+The unknowns are a vector ``u`` in unconstrained space (``params`` bounds
+through a scaled sigmoid), laid out as ``[device | participant 1 | ... |
+participant P]``: device parameters are shared by the cohort, tissue and
+shoulder parameters (and the channel time offsets) belong to one participant.
+Each trial sees ``[device | its participant | its own delays]``
+(``FitLayout.trial_columns``), so its Jacobian has few columns, computed
+exactly by forward-mode AD; the cohort's normal equations are assembled from
+those blocks.
+
+Residuals of a trial: simulated minus measured d1-d3 [m] and T1-T5 [N*m],
+each divided by its noise level, at the measured sample times shifted by the
+trial's channel delays (``offset.draw_wire_s``, ``offset.torque_s``):
+a channel that lags by ``tau`` shows at time ``t`` what happened at ``t - tau``.
+The drives follow the measured angles plus the feed-forward of their PD loop's
+tracking error (:func:`drive_feedforward_basis`), so that the simulated joints do
+not lag the measured ones.
+
+Uncertainty: :func:`covariance` (``s^2 (J^T J)^-1``, white residuals) and
+:func:`covariance_hac` (Newey-West sandwich over time, for residuals that are
+smooth in time); fit/README.md, "Uncertainty", says why the second is the default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coexos_id.model import params as P
+from coexos_id.physics.forces import Condition, SimConfig
+from coexos_id.physics.sim import Simulator
+from coexos_id.pytree import frozen_pytree
+
+OFFSET_NAMES = ("offset.draw_wire_s", "offset.torque_s")
+OFFSET_BOUND_S = 0.1       # |delay| <= 100 ms
+CHANNELS_D = ("d1_m", "d2_m", "d3_m")
+CHANNELS_T = tuple(f"torque_R{i}_nm" for i in range(1, 6))
+
+
+@frozen_pytree
+class TrialData:
+    """One trial prepared for the simulation; arrays padded to the batch's common length."""
+    cond: Condition
+    q_ref: jax.Array          # (T_sim, 5) reference for the drives: measured angles, smoothed
+    qd_ref: jax.Array         # (T_sim, 5)
+    t_meas: jax.Array         # (M,) measured sample times [s] from the trial start
+    d_meas: jax.Array         # (M, 3) d1-d3 [m]
+    t2_meas: jax.Array        # (M, 5) torques [N*m]
+    d_weight: jax.Array       # (M, 3) 1/sigma, 0 where absent or padded
+    t_weight: jax.Array       # (M, 5)
+    base: P.Params            # the trial's participant's fixed parameters (anthropometrics, set-up)
+    ff_e: jax.Array | None = None    # (4, T_sim, 5) drive feed-forward basis (see ``drive_feedforward_basis``)
+    ff_ed: jax.Array | None = None   # (4, T_sim, 5) its time derivative
+
+
+@dataclasses.dataclass(frozen=True)
+class FitLayout:
+    """Which flat names are fitted and where they sit in ``u``: ``[device | participants | trials]``.
+
+    Device parameters are shared by all trials; participant parameters by the
+    trials of one participant; trial parameters (the channel delays: a DAQ that
+    is not synchronised starts with a new delay at every recording) by one trial.
+    """
+    device_names: tuple[str, ...]
+    participant_names: tuple[str, ...]
+    participants: tuple[str, ...]
+    trial_param_names: tuple[str, ...]
+    trials: tuple[str, ...]
+    trial_participants: tuple[str, ...]      # participant of each trial
+
+    @property
+    def n_device(self) -> int:
+        return len(self.device_names)
+
+    @property
+    def n_participant(self) -> int:
+        return len(self.participant_names)
+
+    @property
+    def size(self) -> int:
+        return (self.n_device + self.n_participant * len(self.participants)
+                + len(self.trial_param_names) * len(self.trials))
+
+    def trial_columns(self, i: int) -> np.ndarray:
+        """Entries of ``u`` that trial ``i`` sees, in the order of :meth:`trial_names`."""
+        k = self.participants.index(self.trial_participants[i])
+        p0 = self.n_device + k * self.n_participant
+        t0 = self.n_device + self.n_participant * len(self.participants) + i * len(self.trial_param_names)
+        return np.concatenate([np.arange(self.n_device), np.arange(p0, p0 + self.n_participant),
+                               np.arange(t0, t0 + len(self.trial_param_names))]).astype(int)
+
+    def labels(self) -> list[str]:
+        """Global names of the entries of ``u``: device names, ``PID/name``, ``TRIAL/name``."""
+        return (list(self.device_names) + [f"{pid}/{n}" for pid in self.participants for n in self.participant_names]
+                + [f"{tid}/{n}" for tid in self.trials for n in self.trial_param_names])
+
+    def trial_names(self) -> tuple[str, ...]:
+        return self.device_names + self.participant_names + self.trial_param_names
+
+
+def bounds(names) -> tuple[np.ndarray, np.ndarray]:
+    """Physical bounds of fitted names (model parameters and offsets)."""
+    lo, hi = [], []
+    for n in names:
+        if n in OFFSET_NAMES:
+            lo.append(-OFFSET_BOUND_S)
+            hi.append(OFFSET_BOUND_S)
+        else:
+            (spec,) = P.specs_of([n])
+            lo.append(spec.lo)
+            hi.append(spec.hi)
+    return np.array(lo), np.array(hi)
+
+
+def to_physical(u, lo, hi):
+    return lo + (hi - lo) * jax.nn.sigmoid(u)
+
+
+def to_unconstrained(x, lo, hi):
+    t = np.clip((np.asarray(x) - lo) / (hi - lo), 1e-12, 1 - 1e-12)
+    return np.log(t) - np.log1p(-t)
+
+
+def dphys_du(u, lo, hi):
+    s = jax.nn.sigmoid(u)
+    return (hi - lo) * s * (1 - s)
+
+
+def _interp(t_query, t_grid, values):
+    """Linear interpolation of (T, k) values on a uniform grid at t_query (M,) -> (M, k)."""
+    dt = t_grid[1] - t_grid[0]
+    x = jnp.clip((t_query - t_grid[0]) / dt, 0.0, t_grid.shape[0] - 1.000001)
+    i = jnp.floor(x).astype(jnp.int32)
+    w = (x - i)[:, None]
+    return values[i] * (1 - w) + values[i + 1] * w
+
+
+def drive_feedforward_basis(q, qd, qdd, torque_nm, armature_kg_m2, cfg: SimConfig, dt: float):
+    """Tracking-error basis that makes the simulated drives follow the *measured* angles.
+
+    The simulated drives are PD loops (``cfg.kp/kd``) on a reference.  Driven with
+    the measured angles as the reference, the simulation lags them by the loop's
+    tracking error ``e`` with ``kp e + kd e' = tau_pd`` (about 1 mrad on R2 for
+    5 N*m): a deterministic model error that biased every identified parameter
+    (fit/README.md, "Uncertainty").  The PD torque the real motion needed follows
+    from the measured output torque, the drive model and the measured motion,
+    ``tau_pd = T + viscous w + armature a + (coulomb + stribeck exp(-(w/w_s)^2)) tanh(w/w_eps)``,
+    which is linear in the drive parameters: ``e = E0 + viscous E1 + coulomb E2 + stribeck E3``
+    with ``E_k`` the loop's response (implicit Euler, ``e(0) = 0``) to the basis signals.
+    ``q, qd, qdd, torque_nm``: (T, 5) at the simulation step ``dt``; returns
+    ``(E (4, T, 5), E' (4, T, 5))`` (NumPy).  :func:`drive_reference` combines them.
+    """
+    kp = np.asarray(cfg.kp_nm_per_rad, float)
+    kd = np.asarray(cfg.kd_nm_s_per_rad, float)
+    w_eps, w_s = float(cfg.drive_w_eps_rad_s), float(cfg.drive_w_stribeck_rad_s)
+    th = np.tanh(qd / w_eps)
+    x = np.stack([torque_nm + np.asarray(armature_kg_m2) * qdd, qd, th, np.exp(-((qd / w_s) ** 2)) * th])
+    a = (kd / dt) / (kp + kd / dt)
+    b = 1.0 / (kp + kd / dt)
+    e = np.zeros_like(x)
+    prev = np.zeros(x.shape[::2])
+    for k in range(x.shape[1]):           # (4, 5) per step: cheap next to one simulated step
+        prev = a * prev + b * x[:, k]
+        e[:, k] = prev
+    ed = (x - kp * e) / kd                 # exact for the loop: kp e + kd e' = x
+    return e, ed
+
+
+def drive_reference(trial: TrialData, p: P.Params):
+    """Reference of the simulated drives: measured angles plus the feed-forward tracking error. Traceable."""
+    if trial.ff_e is None:
+        return trial.q_ref, trial.qd_ref
+    dr = p.device.drives
+    coef = jnp.stack([jnp.ones_like(dr.coulomb_nm), dr.viscous_nm_s_per_rad, dr.coulomb_nm, dr.stribeck_nm])
+    return (trial.q_ref + jnp.einsum("kj,ktj->tj", coef, trial.ff_e),
+            trial.qd_ref + jnp.einsum("kj,ktj->tj", coef, trial.ff_ed))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialPrelude:
+    """What every trial residual does around its rollout: unknowns -> parameters, trajectory -> residuals."""
+    model_names: tuple[str, ...]
+    model_pos: np.ndarray        # where the model parameters sit in a trial's unknowns
+    off_pos: dict                # offset name -> position in a trial's unknowns
+    lo: np.ndarray
+    hi: np.ndarray
+    slider_q: np.ndarray         # qpos of the sliders d1-d3
+
+    def physical(self, u, trial: TrialData):
+        """Unconstrained unknowns of a trial -> (physical values, the trial's Params)."""
+        x = to_physical(u, self.lo, self.hi)
+        return x, P.with_values(trial.base, self.model_names, x[self.model_pos])
+
+    def offsets(self, x):
+        """(draw-wire delay, torque delay) [s] of a trial's physical values (0 where not fitted)."""
+        return tuple(x[self.off_pos[n]] if n in self.off_pos else 0.0 for n in OFFSET_NAMES)
+
+    def measurement_residual(self, x, trial: TrialData, time_s, qpos, torque_nm):
+        """Simulated minus measured d1-d3 and T1-T5 at the measured (delayed) times, weighted: (M*8,)."""
+        tau_d, tau_t = self.offsets(x)
+        d_sim = _interp(trial.t_meas - tau_d, time_s, qpos[:, self.slider_q])
+        t_sim = _interp(trial.t_meas - tau_t, time_s, torque_nm)
+        r_d = (d_sim - trial.d_meas) * trial.d_weight
+        r_t = (t_sim - trial.t2_meas) * trial.t_weight
+        return jnp.concatenate([r_d.ravel(), r_t.ravel()])
+
+
+def trial_prelude(sim: Simulator, layout: FitLayout) -> TrialPrelude:
+    names = layout.trial_names()
+    lo, hi = bounds(names)
+    return TrialPrelude(tuple(n for n in names if n not in OFFSET_NAMES),
+                        np.array([i for i, n in enumerate(names) if n not in OFFSET_NAMES], dtype=int),
+                        {n: names.index(n) for n in OFFSET_NAMES if n in names}, lo, hi,
+                        np.array(sim.idx.slider_qpos[:3]))
+
+
+def make_trial_residual(sim: Simulator, layout: FitLayout, cfg: SimConfig):
+    """``residual(u_trial, trial) -> (M*8,)`` for one trial; pure, jit/vmap/jacfwd-able.
+
+    Parameters that are not fitted come from ``trial.base``.
+    """
+    pre = trial_prelude(sim, layout)
+
+    def residual(u, trial: TrialData):
+        x, p = pre.physical(u, trial)
+        q_ref, qd_ref = drive_reference(trial, p)
+        traj = sim.rollout(p, trial.cond, q_ref, qd_ref, cfg)
+        return pre.measurement_residual(x, trial, traj.time_s, traj.qpos, traj.torque_sensor_nm)
+
+    return residual
+
+
+JACOBIAN_MODES = ("auto", "vmap", "loop", "fd")
+
+
+def resolve_jacobian_mode(mode: str) -> str:
+    """``"auto"`` -> ``"fd"`` on a CPU, ``"vmap"`` on an accelerator; any other mode is checked and kept.
+
+    On a CPU central differences are both cheaper (a rollout costs about a quarter of a JVP, and
+    nothing but the residual compiles) and better for the step: on the recovery problem of
+    ``tests/test_fit.py`` they reached the truth's cost in 9 iterations, where exact JVPs stalled
+    above it after 14 (fit/README.md, "Jacobians").
+    """
+    if mode == "auto":
+        return "fd" if jax.default_backend() == "cpu" else "vmap"
+    if mode not in JACOBIAN_MODES:
+        raise ValueError(f"jacobian mode must be one of {JACOBIAN_MODES}, got {mode!r}")
+    return mode
+
+
+def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode: str = "auto",
+                         fd_step: float = 1e-2):
+    """Jitted ``residuals(U, trials) -> (n_trials, R)`` and ``jacobians(U, trials) -> (n_trials, R, k)``.
+
+    ``U`` is (n_trials, k): each trial's slice of ``u`` (see ``FitLayout.trial_columns``).
+    ``mode``: ``"fd"`` (the CPU default, ``"auto"``: :func:`resolve_jacobian_mode`): central
+    differences of step ``fd_step`` (unconstrained units), all 2k perturbed parameter sets of all
+    trials as the lanes of one batched program (:func:`lane_program`), at a truncation error of
+    order ``fd_step**2`` (smooth costs only: fit/README.md, "Time step").  ``"vmap"`` batches
+    the k exact JVPs (``jax.jacfwd``; for accelerators), ``"loop"`` calls one compiled JVP per
+    trial and column (on a CPU XLA compiles the vmapped JVP of a long rollout very slowly, while
+    a single JVP compiles in about a minute).
+    """
+    res = make_trial_residual(sim, layout, cfg)
+    mode = resolve_jacobian_mode(mode)
+    if mode == "fd":
+        lanes = lane_program(res)
+        return (lambda U, trials: lanes(np.asarray(U)[None], trials)[0],
+                lambda U, trials: central_differences_batched(lanes, U, trials, fd_step))
+    if mode == "vmap":
+        return jax.jit(jax.vmap(res)), jax.jit(jax.vmap(jax.jacfwd(res)))
+    # On a CPU, vmapping a long rollout's JVP is slower than a loop and compiles for minutes:
+    # one compiled residual and one compiled JVP, called per trial (and per column).
+    one = jax.jit(res)
+    column = jax.jit(lambda u, v, trial: jax.jvp(lambda w: res(w, trial), (u,), (v,))[1])
+    pick = lambda trials, i: jax.tree.map(lambda x: x[i], trials)
+
+    def residuals(U, trials):
+        return np.stack([np.asarray(one(U[i], pick(trials, i))) for i in range(U.shape[0])])
+
+    def jacobians(U, trials):
+        eye = np.eye(U.shape[1])
+        return np.stack([np.stack([np.asarray(column(U[i], eye[j], pick(trials, i))) for j in range(U.shape[1])],
+                                  axis=-1) for i in range(U.shape[0])])
+
+    return residuals, jacobians
+
+
+def lane_program(res):
+    """``lanes(U (L, n_trials, k), trials) -> (L, n_trials, R)``: ``res`` on L parameter sets of every trial.
+
+    Two nested vmaps -- trials inside, parameter sets ("lanes") outside -- in one jitted program.
+    On this CPU the shape matters (measured, mechanism not traced; fit/README.md, "Batched central
+    differences"):
+    8 lanes x 2 trials of Experiments I and III ran 14x faster per rollout than one trial alone
+    (MJX on a CPU is dispatch-bound at batch 1), but with a batch axis of size 1, or one flat vmap,
+    the same program ran 30-60x *slower* than the loop.  So both axes are padded to at least 2
+    (the copies' results are dropped).  One compile per shape.
+    """
+    f = jax.jit(jax.vmap(jax.vmap(res), in_axes=(0, None)))
+    return lambda U, trials: call_padded(f, (U,), trials)
+
+
+def call_padded(f, lane_args, trials):
+    """``f(*lane_args, trials)`` with the lane and trial axes padded to at least 2 (see :func:`lane_program`).
+
+    ``lane_args``: arrays (L, n_trials, ...); ``trials``: a pytree of (n_trials, ...) arrays.  Every
+    output is cut back to ``[:L, :n_trials]``.
+    """
+    lane_args = [np.asarray(a) for a in lane_args]
+    n_l, n_t = lane_args[0].shape[:2]
+    if n_t < 2:
+        lane_args = [np.concatenate([a, a[:, -1:]], axis=1) for a in lane_args]
+        trials = jax.tree.map(lambda a: np.concatenate([a, a[-1:]]), trials)
+    if n_l < 2:
+        lane_args = [np.concatenate([a, a[-1:]]) for a in lane_args]
+    return jax.tree.map(lambda y: np.asarray(y)[:n_l, :n_t], f(*lane_args, trials))
+
+
+def central_differences_batched(lanes, U, trials, step: float) -> np.ndarray:
+    """:func:`central_differences` with all 2k evaluations as lanes of one call of :func:`lane_program`."""
+    U = np.asarray(U, float)
+    k = U.shape[1]
+    E = np.concatenate([np.eye(k), -np.eye(k)]) * step
+    R = np.asarray(lanes(U[None] + E[:, None, :], trials))
+    return np.stack([(R[j] - R[k + j]) / (2 * step) for j in range(k)], axis=-1)
+
+
+def central_differences(residuals, U, trials, step: float) -> np.ndarray:
+    """``(n_trials, R, k)`` central differences of ``residuals(U, trials)`` at ``step`` (unconstrained units).
+
+    Each trial depends only on its own row of ``U``, so moving column ``j`` of every row at once
+    gives every trial's column ``j``: 2k batch evaluations, whatever the number of trials.
+    """
+    U = np.asarray(U, float)
+    cols = []
+    for j in range(U.shape[1]):
+        E = np.zeros_like(U)
+        E[:, j] = step
+        cols.append((np.asarray(residuals(U + E, trials)) - np.asarray(residuals(U - E, trials))) / (2 * step))
+    return np.stack(cols, axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Prior:
+    """Gaussian prior on physical values: ``(x - mean) / std`` rows appended to the residual."""
+    mean: np.ndarray      # (n,) over the global u layout; NaN = no prior
+    std: np.ndarray
+
+    def residual(self, x: np.ndarray) -> np.ndarray:
+        m = np.isfinite(self.mean)
+        return ((x - self.mean) / self.std)[m]
+
+    def jacobian(self, dx_du: np.ndarray) -> np.ndarray:
+        m = np.isfinite(self.mean)
+        J = np.zeros((int(m.sum()), self.mean.size))
+        J[np.arange(int(m.sum())), np.flatnonzero(m)] = dx_du[m] / self.std[m]
+        return J
+
+
+def assemble(layout: FitLayout, r_trials: np.ndarray, J_trials: np.ndarray | None = None):
+    """Stack per-trial residuals (and Jacobian blocks) into the global ``r`` (N,) and ``J`` (N, n)."""
+    r = np.asarray(r_trials).reshape(-1)
+    if J_trials is None:
+        return r, None
+    n_t, R, k = J_trials.shape
+    J = np.zeros((n_t * R, layout.size))
+    for i in range(n_t):
+        J[i * R:(i + 1) * R, layout.trial_columns(i)] = J_trials[i]
+    return r, J
+
+
+def lm_step(J: np.ndarray, r: np.ndarray, lam: float) -> np.ndarray:
+    """Levenberg-Marquardt step with Marquardt's diagonal scaling: (J^T J + lam diag(J^T J)) du = -J^T r."""
+    JtJ = J.T @ J
+    g = J.T @ r
+    d = np.maximum(np.diag(JtJ), 1e-12 * max(np.max(np.diag(JtJ)), 1e-300))
+    A = JtJ + lam * np.diag(d)
+    try:
+        return -np.linalg.solve(A, g)
+    except np.linalg.LinAlgError:
+        return -np.linalg.lstsq(A, g, rcond=None)[0]
+
+
+def covariance(J: np.ndarray, r: np.ndarray, n_params: int) -> tuple[np.ndarray, float]:
+    """Covariance of ``u`` from the Gauss-Newton Hessian, scaled by the residual variance."""
+    dof = max(r.size - n_params, 1)
+    s2 = float(r @ r) / dof
+    JtJ = J.T @ J
+    try:
+        cov = np.linalg.inv(JtJ)
+    except np.linalg.LinAlgError:
+        cov = np.linalg.pinv(JtJ)
+    return cov * s2, s2
+
+
+def consider_covariance(J: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the uncertainty of parameters held fixed adds to the covariance of ``u`` (consider covariance).
+
+    ``J`` (R, n): the weighted residuals' Jacobian with respect to the unknowns; ``C`` (R, m): with
+    respect to the parameters held fixed ("considered"), each column scaled by that parameter's
+    standard deviation.  To first order a fixed value off by one standard deviation moves the
+    least-squares estimate by ``G = -(J^T J)^-1 J^T C``; independent errors add ``G G^T``.
+    Returns ``(G G^T, G)``.
+    """
+    H = J.T @ J
+    try:
+        G = -np.linalg.solve(H, J.T @ C)
+    except np.linalg.LinAlgError:
+        G = -np.linalg.pinv(H) @ (J.T @ C)
+    return G @ G.T, G
+
+
+def time_scores(J: np.ndarray, r: np.ndarray, n_trials: int, m: int) -> np.ndarray:
+    """Per-sample contributions ``J_t^T r_t`` to the gradient, (n_trials, m, n).
+
+    Rows are laid out as :func:`make_trial_residual` writes them, trial after
+    trial: ``m`` samples x 3 displacements, then ``m`` x 5 torques; rows after
+    the trials' (prior rows) are ignored here.  The channels of one sample are
+    summed, so correlations between channels at equal times are kept.
+    """
+    R = 8 * m
+    g = J[: n_trials * R].reshape(n_trials, R, -1) * r[: n_trials * R].reshape(n_trials, R, 1)
+    return (g[:, : 3 * m].reshape(n_trials, m, 3, -1).sum(2)
+            + g[:, 3 * m:].reshape(n_trials, m, 5, -1).sum(2))
+
+
+def hac_bandwidth(scores: np.ndarray, max_lag: int | None = None) -> int:
+    """Bartlett-kernel bandwidth from an AR(1) fit of each score series (Andrews 1991, eq. 6.4).
+
+    ``scores``: (n_trials, m, n).  Residuals of a simulation model that misses
+    something are smooth in time (lag-1 autocorrelation 0.9-0.99 seen in the
+    recovery tests), so the fixed rule-of-thumb lag ``4 (m/100)^(2/9)`` would
+    undercount them badly; the plug-in rule grows with the autocorrelation.
+    """
+    n_t, m, n = scores.shape
+    max_lag = max_lag or max(1, m // 2)
+    num = den = 0.0
+    for j in range(n):
+        x, y = scores[:, 1:, j].ravel(), scores[:, :-1, j].ravel()
+        yy = float(y @ y)
+        if yy <= 0:
+            continue
+        rho = float(np.clip((x @ y) / yy, -0.99, 0.99))
+        s2 = float(np.mean((x - rho * y) ** 2))
+        num += 4 * rho**2 * s2**2 / ((1 - rho) ** 6 * (1 + rho) ** 2)
+        den += s2**2 / (1 - rho) ** 4
+    if den <= 0:
+        return 0
+    alpha = num / den
+    return int(min(max_lag, np.floor(1.1447 * (alpha * m) ** (1.0 / 3.0))))
+
+
+def covariance_hac(J: np.ndarray, r: np.ndarray, n_trials: int, m: int, bandwidth: int | None = None,
+                   ) -> tuple[np.ndarray, dict]:
+    """Sandwich covariance of ``u`` robust to residuals correlated in time (Newey-West, Bartlett kernel).
+
+    ``cov = H^-1 Omega H^-1`` with ``H = J^T J`` and ``Omega`` the long-run
+    variance of the per-sample scores (:func:`time_scores`), summed over trials
+    (trials are independent recordings).  Prior rows (after the trials') count
+    with their nominal variance ``J_p^T J_p``.  With white residuals of the
+    assumed noise level this equals :func:`covariance`; with smooth residuals
+    (model error, unmodelled delays, resampling) it is wider by the factor the
+    autocorrelation calls for.  It is never narrower than :func:`covariance`: a
+    sandwich below the model-based variance is the estimator's own sampling error
+    (large where a parameter's scores sit in a few samples), not information --
+    each standard deviation is floored at
+    Gauss-Newton's, the correlations are the sandwich's.  Returns ``(cov, info)``;
+    ``info`` has the bandwidth and the sandwich's standard-deviation inflation
+    against :func:`covariance` per parameter, before the floor.
+    """
+    n = J.shape[1]
+    S = time_scores(J, r, n_trials, m)
+    L = hac_bandwidth(S) if bandwidth is None else int(bandwidth)
+    omega = np.einsum("tki,tkj->ij", S, S)
+    for lag in range(1, min(L, m - 1) + 1):
+        w = 1.0 - lag / (L + 1.0)
+        G = np.einsum("tki,tkj->ij", S[:, lag:], S[:, :-lag])
+        omega += w * (G + G.T)
+    Jp = J[n_trials * 8 * m:]
+    omega += Jp.T @ Jp
+    H = J.T @ J
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        Hi = np.linalg.pinv(H)
+    cov = Hi @ omega @ Hi
+    cov = 0.5 * (cov + cov.T)
+    gn, _ = covariance(J, r, n)
+    infl = np.sqrt(np.diag(cov) / np.maximum(np.diag(gn), 1e-300))
+    floor = np.maximum(infl, 1.0) / np.maximum(infl, 1e-150)
+    cov = cov * np.outer(floor, floor)
+    return cov, {"bandwidth": L, "sd_inflation": infl}
+
+
+def confidence_intervals(u: np.ndarray, cov: np.ndarray, lo: np.ndarray, hi: np.ndarray, z: float = 1.959964):
+    """95 % intervals in physical units: the unconstrained interval mapped through the monotone transform."""
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    lo_x = np.asarray(to_physical(u - z * sd, lo, hi))
+    hi_x = np.asarray(to_physical(u + z * sd, lo, hi))
+    return lo_x, hi_x
+
+
+def identifiability(J: np.ndarray, labels: list[str], x: np.ndarray, rel_tol: float = 1e-3, top: int = 3):
+    """Fisher-information SVD in relative units: weak directions and the parameters that make them.
+
+    Columns are scaled by the parameter values (``d r / d log x``) so that the
+    singular values compare relative changes.  Returns a list of dicts
+    ``{"singular_value", "relative", "combination": [(label, weight), ...]}`` for
+    every direction whose singular value is below ``rel_tol`` of the largest.
+    """
+    scale = np.where(np.abs(x) > 0, np.abs(x), 1.0)
+    Js = J * scale[None, :]
+    _, s, vt = np.linalg.svd(Js, full_matrices=False)
+    out = []
+    for k in np.flatnonzero(s < rel_tol * s[0]):
+        v = vt[k]
+        order = np.argsort(-np.abs(v))[:top]
+        out.append({"singular_value": float(s[k]), "relative": float(s[k] / s[0]),
+                    "combination": [(labels[i], float(v[i])) for i in order]})
+    return s, out

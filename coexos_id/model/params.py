@@ -1,0 +1,531 @@
+"""Parameter sets: frozen pytree dataclasses with units in the field names.
+
+A :class:`Params` is the whole physical description that the simulation needs
+beyond the MJCF topology: the exoskeleton's springs and friction (shared by
+every participant), and the participant's tissue, shoulder girdle, arm and
+strap geometry.  Every leaf is a ``jax.Array`` so a ``Params`` can be vmapped,
+differentiated and sharded.
+
+Three things live here and nowhere else:
+
+* the *bounds* of every quantity (``_SPECS``), used to reject impossible files
+  and to build the unconstrained transforms of the optimiser;
+* the *flat names* (``sliders.P3.stiffness_n_per_m``) used in every JSON file
+  the package writes (truth, fit results, sweeps);
+* the *units*, derived from the field-name suffix by :func:`unit_of`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coexos_id.model import names
+from coexos_id.model.anthropometry import (
+    REFERENCE_HEIGHT_M,
+    REFERENCE_WEIGHT_KG,
+    arm_segments,
+)
+from coexos_id.model.kinematics import D0_MM, L0_MM, L2_MM
+from coexos_id.physics.forcelaws import HYSTERESIS_THRESHOLDS_M
+from coexos_id.pytree import frozen_pytree
+
+FORMAT = "coexos-id/params"
+FORMAT_VERSION = 1
+
+# Fixed slip thresholds of the tissue's Maxwell-slip bank (forcelaws.HYSTERESIS_THRESHOLDS_M): geometric
+# from 0.5 mm to 16 mm, covering skin shear (sub-mm) to strap slippage (cm).
+N_HYSTERESIS = len(HYSTERESIS_THRESHOLDS_M)
+
+
+@frozen_pytree
+class SliderParams:
+    """Passive sliders P1-P4 (arrays (4,), order ``names.SLIDERS``).
+
+    Spring force ``-(stiffness * q + preload)``; friction ``-(coulomb + stribeck *
+    exp(-(v/v_s)^2)) tanh(v/v_eps) - viscous * v``.
+    """
+    stiffness_n_per_m: jax.Array
+    preload_n: jax.Array
+    coulomb_n: jax.Array
+    stribeck_n: jax.Array
+    viscous_n_s_per_m: jax.Array
+
+
+@frozen_pytree
+class DriveParams:
+    """Active drives R1-R5 (arrays (5,), order ``names.ACTIVE_JOINTS``), on the output side."""
+    coulomb_nm: jax.Array
+    stribeck_nm: jax.Array             # breakaway excess over Coulomb
+    viscous_nm_s_per_rad: jax.Array
+    armature_kg_m2: jax.Array          # rotor + wave generator inertia reflected through the gear
+    balance_r2_nm: jax.Array           # scalar: R2 balance-spring torque at 90 deg, `balance * sin(q_R2)`
+
+
+@frozen_pytree
+class TissueParams:
+    """Soft tissue under the straps, per cuff (order ``names.CUFFS``).
+
+    Along the segment: a Maxwell-slip bank (weights (2, N) on the fixed
+    thresholds above) + an elastic and a viscous term.  Across it: a linear
+    spring-damper.  Rotation: torsion about the segment axis and tilt about the
+    two others.
+    """
+    hysteresis_n_per_m: jax.Array          # (2, N_HYSTERESIS), non-negative
+    elastic_n_per_m: jax.Array             # (2,)
+    viscous_n_s_per_m: jax.Array           # (2,)
+    radial_stiffness_n_per_m: jax.Array    # (2,)
+    radial_damping_n_s_per_m: jax.Array    # (2,)
+    torsion_nm_per_rad: jax.Array          # (2,)
+    tilt_nm_per_rad: jax.Array             # (2,)
+    rotational_damping_nm_s_per_rad: jax.Array  # (2,)
+
+
+@frozen_pytree
+class ShoulderParams:
+    """GH kinematics (Eq. 5) and the girdle that drives the GH towards it (scalars)."""
+    l0_m: jax.Array
+    girdle_stiffness_n_per_m: jax.Array
+    girdle_damping_n_s_per_m: jax.Array
+
+
+@frozen_pytree
+class ArmParams:
+    """Participant's arm segments (scalars); inertias follow de Leva's radii of gyration."""
+    upper_arm_length_m: jax.Array
+    forearm_length_m: jax.Array
+    hand_length_m: jax.Array
+    upper_arm_mass_kg: jax.Array
+    forearm_mass_kg: jax.Array
+    hand_mass_kg: jax.Array
+
+
+@frozen_pytree
+class GeometryParams:
+    """Strap placement and the exoskeleton's offset from the GH (Table 4; scalars)."""
+    d0_m: jax.Array                  # R2 centre above the GH at phi = 0
+    upper_arm_strap_m: jax.Array     # l2: GH centre to the upper-arm strap
+    forearm_strap_m: jax.Array       # elbow centre to the forearm strap
+
+
+@frozen_pytree
+class DeviceParams:
+    """Everything that belongs to the machine: shared by all participants of a cohort."""
+    sliders: SliderParams
+    drives: DriveParams
+
+
+@frozen_pytree
+class ParticipantParams:
+    """Everything that belongs to one participant."""
+    tissue: TissueParams
+    shoulder: ShoulderParams
+    arm: ArmParams
+    geometry: GeometryParams
+
+
+@frozen_pytree
+class Params:
+    device: DeviceParams
+    participant: ParticipantParams
+
+
+# ---------------------------------------------------------------------------
+# Units, derived from the name suffix.  Longest suffix first.
+_UNIT_SUFFIXES = (
+    ("_nm_s_per_rad", "N*m*s/rad"), ("_nm_per_rad", "N*m/rad"), ("_n_s_per_m", "N*s/m"),
+    ("_n_per_m", "N/m"), ("_kg_m2", "kg*m^2"), ("_nm", "N*m"), ("_kg", "kg"), ("_n", "N"),
+    ("_m", "m"),
+)
+# Units people write by mistake, and how to convert them.
+_UNIT_HINTS = {"N/mm": "multiply by 1000 to get N/m", "mm": "divide by 1000 to get m",
+               "N*s/mm": "multiply by 1000 to get N*s/m", "g": "divide by 1000 to get kg",
+               "N*m/deg": "multiply by 57.2958 to get N*m/rad", "cm": "divide by 100 to get m",
+               "kg*cm^2": "divide by 1e4 to get kg*m^2", "N*mm": "divide by 1000 to get N*m"}
+
+
+def unit_of(name: str) -> str:
+    """SI unit of a field or flat parameter name, from its suffix."""
+    field = name.split(".")[-1]
+    for suffix, unit in _UNIT_SUFFIXES:
+        if field.endswith(suffix):
+            return unit
+    raise KeyError(f"parameter name {name!r} has no unit suffix")
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """Physical bounds [lo, hi] of a quantity and a typical scale for the optimiser."""
+    lo: float
+    hi: float
+    scale: float
+
+
+# group path -> field -> Spec.  Bounds are physical plausibility, not priors.
+_SPECS: dict[str, dict[str, Spec]] = {
+    "device.sliders": {
+        "stiffness_n_per_m": Spec(0.0, 2e4, 500.0),
+        "preload_n": Spec(-200.0, 200.0, 10.0),
+        "coulomb_n": Spec(0.0, 100.0, 2.0),
+        "stribeck_n": Spec(0.0, 100.0, 1.0),
+        "viscous_n_s_per_m": Spec(0.0, 2e3, 20.0),
+    },
+    "device.drives": {
+        "coulomb_nm": Spec(0.0, 50.0, 1.0),
+        "stribeck_nm": Spec(0.0, 50.0, 0.5),
+        "viscous_nm_s_per_rad": Spec(0.0, 200.0, 2.0),
+        "armature_kg_m2": Spec(0.0, 20.0, 0.5),
+        "balance_r2_nm": Spec(0.0, 100.0, 5.0),
+    },
+    "participant.tissue": {
+        "hysteresis_n_per_m": Spec(0.0, 2e4, 200.0),
+        "elastic_n_per_m": Spec(0.0, 2e4, 300.0),
+        "viscous_n_s_per_m": Spec(0.0, 500.0, 10.0),
+        "radial_stiffness_n_per_m": Spec(100.0, 2e4, 3000.0),
+        "radial_damping_n_s_per_m": Spec(0.0, 500.0, 20.0),
+        "torsion_nm_per_rad": Spec(0.0, 50.0, 1.7),
+        "tilt_nm_per_rad": Spec(0.0, 200.0, 5.0),
+        "rotational_damping_nm_s_per_rad": Spec(0.0, 10.0, 0.05),
+    },
+    "participant.shoulder": {
+        "l0_m": Spec(0.10, 0.30, 0.18),
+        "girdle_stiffness_n_per_m": Spec(1e3, 1e5, 2e4),
+        "girdle_damping_n_s_per_m": Spec(0.0, 2e3, 200.0),
+    },
+    "participant.arm": {
+        "upper_arm_length_m": Spec(0.15, 0.45, 0.28),
+        "forearm_length_m": Spec(0.15, 0.40, 0.27),
+        "hand_length_m": Spec(0.04, 0.15, 0.09),
+        "upper_arm_mass_kg": Spec(0.5, 6.0, 2.0),
+        "forearm_mass_kg": Spec(0.3, 4.0, 1.2),
+        "hand_mass_kg": Spec(0.1, 1.5, 0.45),
+    },
+    "participant.geometry": {
+        "d0_m": Spec(-0.05, 0.10, 0.03),
+        "upper_arm_strap_m": Spec(0.05, 0.30, 0.15),
+        "forearm_strap_m": Spec(0.05, 0.30, 0.16),
+    },
+}
+
+# Element labels of each array field, in order; scalars have none.
+_LABELS: dict[str, tuple[str, ...]] = {
+    "device.sliders": names.SLIDERS,
+    "device.drives": names.ACTIVE_JOINTS,
+    "participant.tissue": names.CUFFS,
+}
+
+
+def _groups(p: Params) -> Iterator[tuple[str, Any]]:
+    for gpath in _SPECS:
+        obj = p
+        for part in gpath.split("."):
+            obj = getattr(obj, part)
+        yield gpath, obj
+
+
+def _element_names(gpath: str, field: str, shape: tuple[int, ...]) -> list[tuple[str, tuple]]:
+    """Flat names of every scalar of one field, with the index each maps to."""
+    short = gpath.split(".")[-1]
+    labels = _LABELS.get(gpath)
+    if field == "balance_r2_nm":
+        return [(f"{short}.R2.{field}", ())]
+    if not shape:
+        return [(f"{short}.{field}", ())]
+    out = []
+    for idx in np.ndindex(*shape):
+        label = labels[idx[0]] if labels else str(idx[0])
+        if len(idx) == 1:
+            out.append((f"{short}.{label}.{field}", idx))
+        else:  # hysteresis bank: name the element by its threshold
+            thr_um = HYSTERESIS_THRESHOLDS_M[idx[1]] * 1e6
+            base = field[: -len("_n_per_m")]
+            out.append((f"{short}.{label}.{base}_{thr_um:.0f}um_n_per_m", idx))
+    return out
+
+
+def flat_names(p: Params | None = None) -> list[str]:
+    """Every flat parameter name, in a fixed order."""
+    p = default_params() if p is None else p
+    return [n for n, _, _, _ in _flat_entries(p)]
+
+
+def _index_map(p: Params) -> dict[str, tuple[str, str, tuple]]:
+    """Flat name -> (group, field, index), from shapes only (works on traced parameter sets)."""
+    out = {}
+    for gpath, group in _groups(p):
+        for field in _SPECS[gpath]:
+            for name, idx in _element_names(gpath, field, np.shape(getattr(group, field))):
+                out[name] = (gpath, field, idx)
+    return out
+
+
+def _flat_entries(p: Params):
+    for gpath, group in _groups(p):
+        for field, spec in _SPECS[gpath].items():
+            arr = np.asarray(getattr(group, field))
+            for name, idx in _element_names(gpath, field, arr.shape):
+                yield name, (gpath, field, idx), spec, float(arr[idx])
+
+
+def to_flat(p: Params) -> dict[str, float]:
+    """Params -> {flat name: value in SI}."""
+    return {n: v for n, _, _, v in _flat_entries(p)}
+
+
+def from_flat(values: dict[str, float], base: Params | None = None, source: str = "parameters") -> Params:
+    """{flat name: value} -> Params, on top of ``base`` (default parameters).
+
+    Unknown names raise; names absent from ``values`` keep the base value.
+    """
+    base = default_params() if base is None else base
+    entries = list(_flat_entries(base))
+    known = {n for n, *_ in entries}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ParameterError(f"{source}: unknown parameter(s) {unknown}; known names are listed by "
+                             f"`coexos-id params --list`")
+    arrays: dict[tuple[str, str], np.ndarray] = {}
+    for name, (gpath, field, idx), spec, value in entries:
+        arr = arrays.setdefault((gpath, field), np.array(
+            getattr(dict(_groups(base))[gpath], field), dtype=float, copy=True))
+        if name in values:
+            arr[idx] = values[name]
+    return _rebuild(base, arrays)
+
+
+def with_values(base: Params, names_: list[str] | tuple[str, ...], values) -> Params:
+    """``base`` with the scalars ``names_`` set to ``values`` (traceable: jit, grad, vmap)."""
+    where = _index_map(base)
+    unknown = [n for n in names_ if n not in where]
+    if unknown:
+        raise ParameterError(f"unknown parameter(s) {unknown}")
+    groups = dict(_groups(base))
+    arrays = {}
+    for k, n in enumerate(names_):
+        gpath, field, idx = where[n]
+        arr = arrays.get((gpath, field), jnp.asarray(getattr(groups[gpath], field)))
+        arrays[(gpath, field)] = arr.at[idx].set(values[k]) if idx else values[k] + 0 * arr
+    return _rebuild(base, arrays)
+
+
+def bounds(name: str) -> tuple[float, float]:
+    """Physical range [lo, hi] of one flat parameter name, in SI."""
+    (spec,) = specs_of([name])
+    return spec.lo, spec.hi
+
+
+def specs_of(names_: list[str] | tuple[str, ...], base: Params | None = None) -> list[Spec]:
+    """Physical bounds and scale of each flat name, in order."""
+    specs = {n: spec for n, _, spec, _ in _flat_entries(default_params() if base is None else base)}
+    unknown = [n for n in names_ if n not in specs]
+    if unknown:
+        raise ParameterError(f"unknown parameter(s) {unknown}; see `coexos-id params --list`")
+    return [specs[n] for n in names_]
+
+
+def _rebuild(base: Params, arrays: dict[tuple[str, str], np.ndarray]) -> Params:
+    groups = dict(_groups(base))
+    new_groups = {g: dataclasses.replace(obj, **{f: jnp.asarray(a) for (gp, f), a in arrays.items() if gp == g})
+                  for g, obj in groups.items()}
+    return Params(
+        device=DeviceParams(new_groups["device.sliders"], new_groups["device.drives"]),
+        participant=ParticipantParams(new_groups["participant.tissue"], new_groups["participant.shoulder"],
+                                      new_groups["participant.arm"], new_groups["participant.geometry"]))
+
+
+class ParameterError(ValueError):
+    """A parameter file or set that cannot be used; the message names the parameter."""
+
+
+def check(p: Params, source: str = "parameters") -> None:
+    """Raise :class:`ParameterError` naming every value outside its physical bounds or not finite."""
+    problems = []
+    for name, _, spec, value in _flat_entries(p):
+        if not math.isfinite(value):
+            problems.append(f"{name} = {value} is not a finite number")
+        elif not spec.lo <= value <= spec.hi:
+            problems.append(f"{name} = {value:g} {unit_of(name)} is outside the physical range "
+                            f"[{spec.lo:g}, {spec.hi:g}] {unit_of(name)}")
+    if problems:
+        raise ParameterError(f"{source}: " + "; ".join(problems))
+
+
+# ---------------------------------------------------------------------------
+# Unconstrained transforms.  Every quantity has finite bounds, so one scaled
+# sigmoid serves them all; ``scale`` sets how fast it moves near the default.
+
+def _specs_tree(p: Params):
+    """A Params-shaped tree of (lo, hi) arrays."""
+    groups = dict(_groups(p))
+    arrays_lo, arrays_hi = {}, {}
+    for gpath, fields in _SPECS.items():
+        for field, spec in fields.items():
+            shape = np.shape(getattr(groups[gpath], field))
+            arrays_lo[(gpath, field)] = np.full(shape, spec.lo)
+            arrays_hi[(gpath, field)] = np.full(shape, spec.hi)
+    return _rebuild(p, arrays_lo), _rebuild(p, arrays_hi)
+
+
+def to_unconstrained(p: Params) -> Params:
+    """Physical -> unconstrained (logit of the position inside the bounds)."""
+    lo, hi = _specs_tree(p)
+    def f(x, a, b):
+        t = jnp.clip((x - a) / (b - a), 1e-9, 1 - 1e-9)
+        return jnp.log(t) - jnp.log1p(-t)
+    return jax.tree.map(f, p, lo, hi)
+
+
+def from_unconstrained(u: Params, like: Params | None = None) -> Params:
+    """Unconstrained -> physical: ``lo + (hi - lo) * sigmoid(u)``; always inside the bounds."""
+    lo, hi = _specs_tree(u if like is None else like)
+    return jax.tree.map(lambda x, a, b: jnp.clip(a + (b - a) * jax.nn.sigmoid(x), a, b), u, lo, hi)
+
+
+# ---------------------------------------------------------------------------
+# Defaults: the paper's device and mean participant.  Derivations in
+# models/README.md ("Parameters").
+
+def default_params(height_m: float = REFERENCE_HEIGHT_M, weight_kg: float = REFERENCE_WEIGHT_KG,
+                   sex: str = "male", l0_m: float = L0_MM * 1e-3) -> Params:
+    seg = arm_segments(height_m, weight_kg, sex)
+    a = lambda *x: jnp.asarray(x, dtype=float) if len(x) > 1 else jnp.asarray(x[0], dtype=float)
+    # Table 3 gear ratios and estimated motor+wave-generator inertias (models/README.md).
+    gear = np.array([80.0, 120.0, 120.0, 50.0, 120.0])
+    rotor = np.array([1.0e-4, 1.0e-4, 0.4e-4, 0.4e-4, 0.4e-4])
+    # Calibrated to the paper's Experiment I (datasets/calibration/README.md): P3, P1, P2, P4 springs,
+    # P3 friction; P1/P2 stiffer than P3 as §3.2 requires.
+    sliders = SliderParams(
+        stiffness_n_per_m=a(2000.0, 1230.0, 132.0, 142.0),
+        preload_n=a(0.0, 0.0, 0.74, 0.0),
+        coulomb_n=a(4.0, 4.0, 7.66, 2.0),
+        stribeck_n=a(1.5, 1.5, 1.5, 1.0),
+        viscous_n_s_per_m=a(30.0, 30.0, 15.0, 15.0))
+    drives = DriveParams(
+        coulomb_nm=a(1.2, 1.8, 0.8, 0.6, 0.4),
+        stribeck_nm=a(0.4, 0.6, 0.3, 0.2, 0.15),
+        viscous_nm_s_per_rad=a(2.0, 3.0, 1.0, 0.8, 0.5),
+        armature_kg_m2=jnp.asarray(rotor * gear**2),
+        balance_r2_nm=a(6.0))
+    # Maxwell-slip weights: a decreasing-then-flat shape (N/m per element) times the calibrated 0.35.
+    w = 0.35 * np.array([120.0, 150.0, 180.0, 200.0, 150.0, 100.0])
+    tissue = TissueParams(
+        hysteresis_n_per_m=jnp.asarray(np.stack([w, 0.8 * w])),
+        elastic_n_per_m=a(91.0, 300.0),                    # upper arm: calibrated
+        viscous_n_s_per_m=a(10.0, 10.0),
+        radial_stiffness_n_per_m=a(3560.0, 3280.0),        # calibrated inside 2.1-4.5 N/mm (DESIGN §4)
+        radial_damping_n_s_per_m=a(20.0, 15.0),
+        torsion_nm_per_rad=a(1.72, 1.2),                   # 0.03 N*m/deg
+        tilt_nm_per_rad=a(1.53, 3.0),                      # upper arm: calibrated
+        rotational_damping_nm_s_per_rad=a(0.05, 0.03))
+    shoulder = ShoulderParams(l0_m=a(l0_m), girdle_stiffness_n_per_m=a(5.12e4), girdle_damping_n_s_per_m=a(200.0))
+    arm = ArmParams(
+        upper_arm_length_m=a(seg["upper_arm"].length_m), forearm_length_m=a(seg["forearm"].length_m),
+        hand_length_m=a(seg["hand"].length_m), upper_arm_mass_kg=a(seg["upper_arm"].mass_kg),
+        forearm_mass_kg=a(seg["forearm"].mass_kg), hand_mass_kg=a(seg["hand"].mass_kg))
+    geometry = GeometryParams(d0_m=a(D0_MM * 1e-3), upper_arm_strap_m=a(L2_MM * 1e-3),
+                              forearm_strap_m=a(0.6 * seg["forearm"].length_m))
+    return Params(DeviceParams(sliders, drives), ParticipantParams(tissue, shoulder, arm, geometry))
+
+
+# Parameters the fit identifies by default (flat-name prefixes).  Arm and
+# geometry are measured, armature comes from datasheets.
+IDENTIFIED_PREFIXES = ("sliders.", "drives.R", "tissue.", "shoulder.")
+_NOT_IDENTIFIED_FIELDS = ("armature_kg_m2",)
+
+
+def identified_names(p: Params | None = None) -> list[str]:
+    return [n for n in flat_names(p) if n.startswith(IDENTIFIED_PREFIXES)
+            and not n.endswith(_NOT_IDENTIFIED_FIELDS)]
+
+
+# ---------------------------------------------------------------------------
+# Files
+
+def save(p: Params, path: str | os.PathLike, *, overwrite: bool = False, extra: dict | None = None) -> Path:
+    """Write ``{"format", "version", "parameters": {name: {"value", "unit"}}}`` atomically."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --overwrite) to replace it")
+    doc = {"format": FORMAT, "version": FORMAT_VERSION,
+           "parameters": {n: {"value": v, "unit": unit_of(n)} for n, v in to_flat(p).items()}}
+    doc.update(extra or {})
+    write_json_atomic(path, doc)
+    return path
+
+
+def _umask_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def write_json_atomic(path: Path, doc: dict) -> None:
+    """Write JSON to a temporary file beside ``path`` and rename it (readable like a normal file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=2)
+            f.write("\n")
+        os.chmod(tmp, _umask_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load(path: str | os.PathLike, base: Params | None = None, *, require_all: bool = True) -> Params:
+    """Read a parameter file; every problem is reported with the file and parameter name."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ParameterError(f"{path}: no such parameter file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ParameterError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("parameters"), dict):
+        raise ParameterError(f'{path}: expected an object with a "parameters" object inside')
+    return parse_parameters(doc["parameters"], str(path), base, require_all=require_all)
+
+
+def parse_parameters(entries: dict, source: str, base: Params | None = None, *,
+                     require_all: bool = True) -> Params:
+    base = default_params() if base is None else base
+    known = flat_names(base)
+    problems, values = [], {}
+    for name, entry in entries.items():
+        if name not in known:
+            problems.append(f"unknown parameter {name!r}")
+            continue
+        if not isinstance(entry, dict) or "value" not in entry or "unit" not in entry:
+            problems.append(f'{name}: expected {{"value": number, "unit": "{unit_of(name)}"}}')
+            continue
+        unit, value = entry["unit"], entry["value"]
+        if unit != unit_of(name):
+            hint = _UNIT_HINTS.get(unit, "")
+            problems.append(f"{name}: unit {unit!r} given, expected {unit_of(name)!r}"
+                            + (f" ({hint})" if hint else ""))
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            problems.append(f"{name}: value {value!r} is not a number")
+            continue
+        values[name] = float(value)
+    if require_all:
+        missing = [n for n in known if n not in entries]
+        if missing:
+            problems.append(f"missing parameter(s) {missing[:6]}{' ...' if len(missing) > 6 else ''} "
+                            f"({len(missing)} in all); write a complete file with `coexos-id params --defaults`")
+    if problems:
+        raise ParameterError(f"{source}: " + "; ".join(problems))
+    p = from_flat(values, base, source)
+    check(p, source)
+    return p

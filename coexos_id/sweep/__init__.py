@@ -1,0 +1,1 @@
+"""Batch simulation: sweep configs, the plan and its chunked run, metrics, plots."""
