@@ -41,14 +41,14 @@ def truth_of(pid: str, path: Path = TRUTH) -> dict[str, float]:
 
 def compare(result, truth: dict[str, float], start: dict[str, float] | None = None) -> list[dict]:
     """One row per fitted entry: start, fitted, 95 % interval, truth and whether the interval holds it."""
-    from coexos_id.model import params as P
+    from coexos_id.model import params
     lo, hi = result.ci95
     rows = []
     for j, lab in enumerate(result.layout.labels()):
         name = lab.split("/")[-1]
         tv = truth.get(name)
         s = (start or {}).get(name, float("nan"))
-        row = {"label": lab, "name": name, "unit": "s" if name.startswith("offset.") else P.unit_of(name),
+        row = {"label": lab, "name": name, "unit": "s" if name.startswith("offset.") else params.unit_of(name),
                "start": float(s), "fitted": float(result.x[j]), "ci95": [float(lo[j]), float(hi[j])],
                "truth": None if tv is None else float(tv),
                "covered": None if tv is None else bool(lo[j] <= tv <= hi[j])}
@@ -78,10 +78,11 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     jaxsetup.configure(x64=True)
     import logging
 
+    from coexos_id import fileio
     from coexos_id.data import datasets
-    from coexos_id.identify import run as fitting
-    from coexos_id.model import kinematics
-    from coexos_id.model import params as P
+    from coexos_id.identify import config, problem, results
+    from coexos_id.identify.run import run_fit
+    from coexos_id.model import params
     logging.basicConfig(level=logging.WARNING, format="      %(message)s")
     logging.getLogger("coexos_id").setLevel(logging.INFO)      # the fit's iterations, not the bus chatter
     stages["start-up (imports)"] = time.perf_counter() - t_start
@@ -90,52 +91,34 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     print("== coexos-id demo ==")
-    phi = np.arange(0.0, 121.0, 1.0)
-    x0, y0, z0 = (float(v) for v in kinematics.gh_centre_mm(120.0))
-    print(f"[1/3] paper kinematics (l0 = 180 mm): GH at 120 deg = ({x0:.1f}, {y0:.1f}, {z0:.1f}) mm; "
-          f"Eq. 8 d3 max = {float(np.max(kinematics.passive_d3_mm(phi))):.1f} mm (paper: 106 mm)")
+    _print_kinematics()
     stages["kinematics"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     ds = datasets.load(BUNDLED)
     pid = participant or ds.manifest.participants[0].id
-    trials = [t for t in fitting.raw_trials_from_dataset(ds)
+    trials = [t for t in problem.raw_trials_from_dataset(ds)
               if t.participant == pid and t.experiment in DEMO_TRIALS]
     if not trials:
         raise SystemExit(f"demo: no Experiment {DEMO_TRIALS} trials for participant {pid} in {BUNDLED}")
-    cfg = fitting.FitConfig.load(RECIPE)
-    prior, prior_std = fitting.load_prior(PRIOR)
+    cfg = config.FitConfig.load(RECIPE)
+    prior, prior_std = results.load_prior(PRIOR)
     truth = truth_of(pid)
     print(f"[2/3] new-patient fit of participant {pid}: {len(trials)} trial(s) of {BUNDLED.relative_to(ROOT)}, "
           f"recipe {RECIPE.relative_to(ROOT)},\n      device held at its bench calibration "
           f"(--prior {PRIOR.relative_to(ROOT)}) ...", flush=True)
-    dev = P.to_flat(prior)
+    dev = params.to_flat(prior)
     for n in ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n"):
-        print(f"      bench: {n} = {dev[n]:.4g} {P.unit_of(n)} (truth {truth[n]:.4g})")
-    result = fitting.run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=True,
-                             checkpoint=out / "fit" / "checkpoint.json")
+        print(f"      bench: {n} = {dev[n]:.4g} {params.unit_of(n)} (truth {truth[n]:.4g})")
+    result = run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=True,
+                     checkpoint=out / "fit" / "checkpoint.json")
     stages["fit (compile included)"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    paths = fitting.write_results(result, cfg, out / "fit", overwrite=True)
+    paths = results.write_results(result, cfg, out / "fit", overwrite=True)
     stages["report"] = time.perf_counter() - t0
-    print(f"      {result.iterations} iterations in {result.wall_time_s:.0f} s; residual RMS d3 "
-          f"{result.residual_rms['d3_mm']:.2f} mm, T2 {result.residual_rms['T2_nm']:.2f} N*m")
-    rows = compare(result, truth, start=P.to_flat(prior))
-    print(format_table(rows, indent="      "))
-    held = [r for r in rows if r["covered"] is not None]
-    print(f"      the truth lies in the 95 % interval for {sum(r['covered'] for r in held)} of {len(held)} parameters")
-    considered = result.uncertainty.get("considered", {}).get("parameters", {})
-    if considered:
-        listed = ", ".join(f"{k.split('/')[-1]} {v:g} {P.unit_of(k.split('/')[-1])}" for k, v in considered.items())
-        print("      (the intervals carry the measurement error of the participant's set-up, the recipe's\n"
-              f"      [fit.consider], by refits of at most {cfg.consider_iterations} iterations:\n      {listed};\n"
-              "      they hold given the bench-calibrated device: see benchmarks/demo/README.md)")
-    else:
-        print("      (the intervals hold given everything the fit keeps fixed: the bench-calibrated device and the\n"
-              "      participant's measured set-up -- d0, strap positions, segment lengths, each measured to a few mm;\n"
-              "      what those errors move, the fitted values absorb; [fit.consider] in the recipe carries them\n"
-              "      into the intervals: see fit/README.md, \"Considered parameters\")")
+    rows = compare(result, truth, start=params.to_flat(prior))
+    _print_fit(result, cfg, rows)
 
     t0 = time.perf_counter()
     print(f"[3/3] compensation controller, {control_s:g} s against the simulated device (lock-step) ...", flush=True)
@@ -149,9 +132,39 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     print(f"fitted MJCF:   {paths['mjcf']}")
     for k, v in ctrl.items():
         print(f"{k + ':':14s} {v}")
-    P.write_json_atomic(out / "timing.json", {"stages_s": stages, "total_s": total, "participant": pid,
-                                              "fit_iterations": result.iterations, "parameters": rows})
+    fileio.write_json_atomic(out / "timing.json", {"stages_s": stages, "total_s": total, "participant": pid,
+                                                   "fit_iterations": result.iterations, "parameters": rows})
     return 0
+
+
+def _print_kinematics() -> None:
+    """Stage 1: the paper's kinematics (Eqs. 5-8) against the figures it reports."""
+    from coexos_id.model import kinematics
+    phi = np.arange(0.0, 121.0, 1.0)
+    x0, y0, z0 = (float(v) for v in kinematics.gh_centre_mm(120.0))
+    print(f"[1/3] paper kinematics (l0 = 180 mm): GH at 120 deg = ({x0:.1f}, {y0:.1f}, {z0:.1f}) mm; "
+          f"Eq. 8 d3 max = {float(np.max(kinematics.passive_d3_mm(phi))):.1f} mm (paper: 106 mm)")
+
+
+def _print_fit(result, cfg, rows: list[dict]) -> None:
+    """Stage 2's summary: convergence, the fitted values against the truth, what the intervals carry."""
+    from coexos_id.model import params
+    print(f"      {result.iterations} iterations in {result.wall_time_s:.0f} s; residual RMS d3 "
+          f"{result.residual_rms['d3_mm']:.2f} mm, T2 {result.residual_rms['T2_nm']:.2f} N*m")
+    print(format_table(rows, indent="      "))
+    held = [r for r in rows if r["covered"] is not None]
+    print(f"      the truth lies in the 95 % interval for {sum(r['covered'] for r in held)} of {len(held)} parameters")
+    considered = result.uncertainty.get("considered", {}).get("parameters", {})
+    if considered:
+        listed = ", ".join(f"{k.split('/')[-1]} {v:g} {params.unit_of(k.split('/')[-1])}" for k, v in considered.items())
+        print("      (the intervals carry the measurement error of the participant's set-up, the recipe's\n"
+              f"      [fit.consider], by refits of at most {cfg.consider_iterations} iterations:\n      {listed};\n"
+              "      they hold given the bench-calibrated device: see benchmarks/demo/README.md)")
+    else:
+        print("      (the intervals hold given everything the fit keeps fixed: the bench-calibrated device and the\n"
+              "      participant's measured set-up -- d0, strap positions, segment lengths, each measured to a few mm;\n"
+              "      what those errors move, the fitted values absorb; [fit.consider] in the recipe carries them\n"
+              "      into the intervals: see fit/README.md, \"Considered parameters\")")
 
 
 def _control(params_file: Path, out_dir: Path, seconds: float) -> dict[str, str]:

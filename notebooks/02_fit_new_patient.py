@@ -24,8 +24,8 @@
 #     --prior datasets/bundled/bench_calibration.json --out out/fits/P01
 # ```
 #
-# Here the same through the API (`coexos_id.identify.run`): `FitConfig`, `raw_trials_from_dataset`,
-# `run_fit(..., prior=, prior_std=, participant_only=True)`, `write_results`.
+# Here the same through the API (`coexos_id.identify`): `config.FitConfig`, `problem.raw_trials_from_dataset`,
+# `run.run_fit(..., prior=, prior_std=, participant_only=True)`, `results.write_results`.
 #
 # The prior, `datasets/bundled/bench_calibration.json`, is the bench calibration of the bundled
 # dataset's device (its true values plus the bench measurement error stated per entry; made by
@@ -59,9 +59,9 @@ from coexos_id import demo  # noqa: E402
 from coexos_id.data import datasets  # noqa: E402
 from coexos_id.experiments import protocol  # noqa: E402
 from coexos_id.experiments import simulate as experiments  # noqa: E402
-from coexos_id.identify import report  # noqa: E402
-from coexos_id.identify import run as fitting  # noqa: E402
-from coexos_id.model import params as P  # noqa: E402
+from coexos_id.identify import config, problem, report, results  # noqa: E402
+from coexos_id.identify.run import run_fit  # noqa: E402
+from coexos_id.model import params, units  # noqa: E402
 
 ROOT = Path(os.environ.get("COEXOS_ROOT", Path.cwd()))
 while not (ROOT / "datasets" / "bundled").is_dir() and ROOT != ROOT.parent:
@@ -75,17 +75,17 @@ print(f"size {SIZE}; outputs in {OUT}")
 # %% [markdown]
 # ## The prior: the device's bench calibration and the population
 #
-# `fitting.load_prior` reads it the way `coexos-id fit --prior` does: a complete parameter set, and the
+# `results.load_prior` reads it the way `coexos-id fit --prior` does: a complete parameter set, and the
 # spread (`cohort` -> `std`) of every participant parameter that has one.
 
 # %%
-prior, prior_std = fitting.load_prior(PRIOR)
+prior, prior_std = results.load_prior(PRIOR)
 doc = json.loads(PRIOR.read_text())
 for n in ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n", "drives.R2.coulomb_nm"):
     e = doc["parameters"][n]
     print(f"device   {n:40s} {e['value']:9.4g} {e['unit']:6s} +- {e['sd']:.2g} ({e['bench']})")
 for n in ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m"):
-    print(f"patient  {n:40s} {P.to_flat(prior)[n]:9.4g} {P.unit_of(n):6s} +- {prior_std[n]:.2g} (population)")
+    print(f"patient  {n:40s} {params.to_flat(prior)[n]:9.4g} {units.unit_of(n):6s} +- {prior_std[n]:.2g} (population)")
 
 # %% [markdown]
 # ## The session
@@ -104,10 +104,10 @@ if SIZE == "small":
     from coexos_id.physics.sim import Simulator
 
     FITTED = ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m")
-    cfg = fitting.FitConfig(participant=FITTED, fit_offsets=False, max_iterations=4, timestep_s=0.001,
-                            substeps=10, displacement_noise_m=2e-4, torque_noise_nm=0.05)
+    cfg = config.FitConfig(participant=FITTED, fit_offsets=False, max_iterations=4, timestep_s=0.001,
+                           substeps=10, displacement_noise_m=2e-4, torque_noise_nm=0.05)
     device_truth = {n: e["value"] for n, e in truth_doc["device"]["parameters"].items()}
-    truth = P.from_flat({**device_truth, **{n: p01_truth[n] for n in FITTED}}, prior)
+    truth = params.from_flat({**device_truth, **{n: p01_truth[n] for n in FITTED}}, prior)
     sim = Simulator("right", "male", cfg.substeps, timestep=cfg.timestep_s)
     spec = protocol.experiment("I", plane_deg=90.0, speed_deg_s=90.0, settle_s=0.05, hold_s=0.1)
     q, qd, _ = protocol.reference(spec, sim.dt)
@@ -120,13 +120,13 @@ if SIZE == "small":
     for j in range(1, 6):
         cols[f"torque_R{j}_nm"] = cols[f"torque_R{j}_nm"] + rng.normal(0.0, 0.05, cols["time_s"].shape)
     cond = spec.condition()
-    trials = [fitting.RawTrial("new_I", "new", cols, np.asarray(cond.lock), np.asarray(cond.strapped), "I")]
-    truth_flat = P.to_flat(truth)
+    trials = [problem.RawTrial("new_I", "new", cols, np.asarray(cond.lock), np.asarray(cond.strapped), "I")]
+    truth_flat = params.to_flat(truth)
     print(f"synthetic session: Experiment I at 90 deg/s, {cols['time_s'][-1]:.2f} s, {len(cols['time_s'])} samples")
 else:
-    cfg = fitting.FitConfig.load(ROOT / "fit" / "demo.toml")
+    cfg = config.FitConfig.load(ROOT / "fit" / "demo.toml")
     ds = datasets.load(ROOT / "datasets" / "bundled" / "dataset")
-    trials = [t for t in fitting.raw_trials_from_dataset(ds) if t.participant == "P01" and t.experiment == "I"]
+    trials = [t for t in problem.raw_trials_from_dataset(ds) if t.participant == "P01" and t.experiment == "I"]
     sim = None
     truth_flat = {**{n: e["value"] for n, e in truth_doc["device"]["parameters"].items()}, **p01_truth}
     print(f"bundled trial(s): {[t.trial_id for t in trials]}; recipe fit/demo.toml: {cfg.participant}")
@@ -140,13 +140,13 @@ else:
 # cache makes the next run skip that).
 
 # %%
-result = fitting.run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=True,
-                         progress=False, sim=sim)
-paths = fitting.write_results(result, cfg, OUT / "fit", overwrite=True)
+result = run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=True,
+                 progress=False, sim=sim)
+paths = results.write_results(result, cfg, OUT / "fit", overwrite=True)
 print(f"{result.iterations} iteration(s), converged: {result.converged}, {result.wall_time_s:.0f} s; "
       f"cost {result.cost_history[0]:.4g} -> {result.cost_history[-1]:.4g}")
 print("residual RMS:", ", ".join(f"{k} {v:.3g}" for k, v in result.residual_rms.items()))
-rows = demo.compare(result, truth_flat, start=P.to_flat(prior))
+rows = demo.compare(result, truth_flat, start=params.to_flat(prior))
 print(demo.format_table(rows))
 for what, path in paths.items():
     print(f"{what}: {path}")

@@ -42,7 +42,7 @@ import numpy as np
 from coexos_id import jaxsetup
 
 jaxsetup.configure(x64=True)
-from coexos_id.sweep import plots as sweep_plot  # noqa: E402
+from coexos_id.sweep import config, design, files, plots  # noqa: E402
 from coexos_id.sweep import run as sweep  # noqa: E402
 
 ROOT = Path(os.environ.get("COEXOS_ROOT", Path.cwd()))
@@ -66,14 +66,14 @@ SMALL = (ROOT / "fit" / "sweeps" / "tiny.toml").read_text()
 if SIZE == "small":
     path = OUT / "tiny.toml"
     path.write_text(SMALL)
-    cfg = sweep.load_config(path)
+    cfg = config.load_config(path)
 else:
     path = ROOT / "fit" / "sweeps" / "p3_spring.toml"
-    cfg = sweep.load_config(path)
+    cfg = config.load_config(path)
     # run.x64 = false in the file: this notebook runs in float64, so say so, and cut the design.
     cfg = dataclasses.replace(cfg, n_samples=64, run=dataclasses.replace(cfg.run, x64=True))
 print(path.read_text() if SIZE == "small" else f"{path} (n_samples 64, float64)")
-print(f"{sweep.n_total(cfg)} samples x {len(cfg.experiments)} experiment(s): {', '.join(cfg.labels)}")
+print(f"{design.n_total(cfg)} samples x {len(cfg.experiments)} experiment(s): {', '.join(cfg.labels)}")
 print("parameters:", ", ".join(f"{a.name}" for a in cfg.parameters))
 
 # %% [markdown]
@@ -85,8 +85,8 @@ print("parameters:", ", ".join(f"{a.name}" for a in cfg.parameters))
 
 # %%
 res = sweep.run_sweep(cfg, OUT / "sweep", mode="overwrite", progress=False)
-table, meta = sweep.read_results(OUT / "sweep")
-cols = sweep_plot.table_columns(table)
+table, meta = files.read_results(OUT / "sweep")
+cols = plots.table_columns(table)
 print(f"{res.plan.n_samples} samples in {res.plan.n_chunks} chunk(s) of {res.plan.chunk_size}: "
       f"{res.samples_per_s:.2f} samples/s after compiling")
 print("columns:", ", ".join(table.column_names[:12]), "...")
@@ -98,15 +98,15 @@ print("columns:", ", ".join(table.column_names[:12]), "...")
 # `sensitivity.png` (the same as a heat map), `scatter.png` and a pairwise heat map per metric.
 
 # %%
-metrics = sweep_plot.default_metrics(cols, meta["experiments"])
+metrics = plots.default_metrics(cols, meta["experiments"])
 for lab in cfg.labels:                      # also the R2 torque peak, a sign everybody can predict
     c = f"{lab}.torque_R2_peak_nm"
     if c in cols and c not in metrics and np.nanstd(cols[c]) > 0:
         metrics.append(c)
-files = sweep_plot.plot_all(table, meta, OUT / "plots", metrics=metrics, overwrite=True)
-for f in files:
+written = plots.plot_all(table, meta, OUT / "plots", metrics=metrics, overwrite=True)
+for f in written:
     print("wrote", f)
-rho = sweep_plot.spearman_matrix(cols, list(cfg.names), metrics)
+rho = plots.spearman_matrix(cols, list(cfg.names), metrics)
 sens = {m: {p: float(rho[i, j]) for j, p in enumerate(cfg.names)} for i, m in enumerate(metrics)}
 for m, row in sens.items():
     print(f"{m:40s} " + "  ".join(f"{p.split('.')[-2]}.{p.split('.')[-1]}: {v:+.2f}" for p, v in row.items()))
@@ -128,6 +128,6 @@ summary = {"size": SIZE, "samples": int(res.plan.n_samples), "parameters": list(
            "sensitivity": sens,
            "diverged": {lab: int(np.sum(cols[f"{lab}.diverged"])) for lab in cfg.labels},
            "forearm_force_peak_n": {lab: float(np.max(cols[f"{lab}.force_forearm_peak_n"])) for lab in cfg.labels},
-           "plots": [str(f) for f in files]}
+           "plots": [str(f) for f in written]}
 (OUT / "sensitivity.json").write_text(json.dumps(summary, indent=1))
 print(f"wrote {OUT / 'sensitivity.json'}")

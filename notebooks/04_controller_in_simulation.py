@@ -16,7 +16,7 @@
 #
 # The compensation controller (gravity of the exoskeleton and the supported arm, drive friction,
 # misalignment: Pinocchio, from the same MJCF and the identified parameters) talks CANopen CiA 402
-# to five drives. Here the drives are emulated (`coexos_id.control.simdevice`: `canopen` local
+# to five drives. Here the drives are emulated (`coexos_id.control.sim`: `canopen` local
 # nodes on a python-can virtual bus in front of a C-MuJoCo plant with a simulated participant) and
 # the session runs in **lock-step**: the plant advances one control period per SYNC, so the result
 # does not depend on the machine's load and is the same on every run.
@@ -46,7 +46,7 @@ import numpy as np
 from coexos_id.control import cia402
 from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
 from coexos_id.control.session import SessionConfig, run_session
-from coexos_id.control.simdevice import FaultSpec
+from coexos_id.control.sim.faults import FaultSpec
 from coexos_id.experiments import protocol
 from coexos_id.model import names
 

@@ -15,8 +15,7 @@ import numpy as np
 import pytest
 
 from coexos_id.cli import main as cli
-from coexos_id.data import align as datasets_align
-from coexos_id.data import cohort, datasets, trialio
+from coexos_id.data import align, cohort, datasets, population, trialio
 from coexos_id.experiments import sensors
 from coexos_id.model import params
 
@@ -67,19 +66,19 @@ def test_measure_resamples_at_the_requested_rate():
 
 
 # ---------------------------------------------------------------------------
-# Priors and anthropometrics (no simulation)
+# Population spreads and anthropometrics (no simulation)
 
 def test_cohort_anthropometrics_match_the_paper_mean_and_spread():
-    cfg = cohort.CohortConfig(participants=1, measurement=cohort.MeasurementError.exact())
-    people = [cohort.draw_participant(cohort._rng(5, 1, k, 0), f"P{k}", cfg) for k in range(300)]
+    cfg = cohort.CohortConfig(participants=1, measurement=population.MeasurementError.exact())
+    people = [population.draw_participant(population.rng_for(5, 1, k, 0), f"P{k}", cfg) for k in range(300)]
     h = np.array([p.height_m for p in people])
     w = np.array([p.weight_kg for p in people])
     assert h.mean() == pytest.approx(1.77, abs=0.01) and h.std() == pytest.approx(0.065, rel=0.15)
     assert w.mean() == pytest.approx(72.0, abs=2.0) and 5.0 < w.std() < 12.0
     assert np.corrcoef(h, w)[0, 1] > 0.3                     # taller people are heavier (BMI model)
-    lo_hi = {n: datasets._param_range(n) for n in cohort.participant_names()}
+    lo_hi = {n: params.bounds(n) for n in population.participant_names()}
     for p in people[:50]:
-        assert set(p.parameters) == set(cohort.participant_names())
+        assert set(p.parameters) == set(population.participant_names())
         assert all(lo_hi[n][0] <= v <= lo_hi[n][1] for n, v in p.parameters.items())
         assert p.info.height_m == round(p.height_m, 3)        # exact measurement: the truth, rounded
     # l0 follows stature (paper: 180 mm at the mean 177 cm), with individual spread
@@ -87,21 +86,21 @@ def test_cohort_anthropometrics_match_the_paper_mean_and_spread():
     assert l0.mean() == pytest.approx(0.18, abs=0.003) and np.corrcoef(h, l0)[0, 1] > 0.4
 
 
-def test_device_prior_is_shared_and_keeps_datasheet_values():
-    dev = cohort.draw_device(cohort._rng(9, 0))
+def test_device_spread_is_shared_and_keeps_datasheet_values():
+    dev = population.draw_device(population.rng_for(9, 0))
     default = params.to_flat(params.default_params())
-    assert set(dev) == set(cohort.device_names())
+    assert set(dev) == set(population.device_names())
     for n, v in dev.items():
         if n.endswith("armature_kg_m2"):
             assert v == default[n]                            # from datasheets, not drawn
     moved = [n for n in dev if not n.endswith("armature_kg_m2") and dev[n] != default[n]]
     assert len(moved) >= len(dev) - 5                         # everything else is drawn
-    assert cohort.draw_device(cohort._rng(9, 0)) == dev       # pure given the seed
+    assert population.draw_device(population.rng_for(9, 0)) == dev       # pure given the seed
 
 
-def test_every_parameter_has_a_prior():
+def test_every_parameter_has_a_spread():
     for n in params.flat_names():
-        assert cohort._prior_for(n, cohort.PRIORS) is not None, n
+        assert population.spread_for(n, population.SPREADS) is not None, n
 
 
 # ---------------------------------------------------------------------------
@@ -137,10 +136,10 @@ def test_truth_file_layout_and_loading(cohorts):
     a, _, _ = cohorts
     doc = json.loads(a.truth.read_text())
     assert doc["format"] == cohort.TRUTH_FORMAT and a.truth.parent == a.dataset.parent
-    assert list(doc["device"]["parameters"]) == cohort.device_names()
+    assert list(doc["device"]["parameters"]) == population.device_names()
     assert list(doc["participants"]) == ["P01"]
     entries = doc["participants"]["P01"]["parameters"]
-    assert list(entries) == cohort.participant_names()
+    assert list(entries) == population.participant_names()
     for n, e in {**doc["device"]["parameters"], **entries}.items():
         assert e["unit"] == params.unit_of(n) and math.isfinite(e["value"])
     truth = cohort.load_truth(a.truth)
@@ -176,9 +175,9 @@ def test_sensor_models_in_the_files_match_the_recorded_truth(cohorts):
     bias = np.array([sens["torque_bias_nm"][j] for j in ("R1", "R2", "R3", "R4", "R5")])
     diff = (n.torques_nm - i.torques_nm).mean(axis=0)
     np.testing.assert_allclose(diff, bias, atol=0.03)        # noise 0.05/sqrt(277) + a 2 ms delay
-    est = datasets_align.estimate_delay_pair(n.time_s, i.d_m[:, 2], n.d_m[:, 2])
+    est = align.estimate_delay_pair(n.time_s, i.d_m[:, 2], n.d_m[:, 2])
     assert est.reliable and est.delay_s == pytest.approx(sens["delays_s"]["draw_wire"], abs=5e-4)
-    gain = np.polyfit(i.d_m[:, 2], datasets_align.shift_stream(n.time_s, n.d_m[:, 2], est.delay_s), 1)[0]
+    gain = np.polyfit(i.d_m[:, 2], align.shift_stream(n.time_s, n.d_m[:, 2], est.delay_s), 1)[0]
     assert gain == pytest.approx(sens["draw_wire_gain"]["d3_m"], abs=3e-3)
     lsb = sensors.Encoder().lsb_rad
     assert np.max(np.abs(n.angles_rad - i.angles_rad)) <= lsb / 2 + 1e-12

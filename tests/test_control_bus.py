@@ -17,7 +17,7 @@ from coexos_id.control.loop import Phase
 from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
 from coexos_id.control.safety import Fault
 from coexos_id.control.session import SessionConfig, run_session
-from coexos_id.control.simdevice import FaultSpec
+from coexos_id.control.sim.faults import FaultSpec
 from coexos_id.experiments import protocol
 
 SPEC = protocol.experiment("IV", plane_deg=90.0)
@@ -164,13 +164,14 @@ def test_start_refused_when_the_sensors_disagree_with_the_model(tmp_path, fast):
     """The plant's participant has a much heavier forearm than the parameter file says (the wrong
     participant's file): at rest the R4 torque sensor reads more than the model; the drives are
     never enabled.  With the right file the same start passes."""
+    from coexos_id.model import paramfile
     from coexos_id.model import params as P
     fast = dataclasses.replace(fast, safety=dataclasses.replace(fast.safety, rest_check_s=0.5))  # the arm settles
     flat = P.to_flat(P.default_params())
     flat["arm.forearm_mass_kg"] += 2.8
     flat["arm.hand_mass_kg"] += 0.8
     heavy = tmp_path / "heavy.json"
-    P.save(P.from_flat(flat), heavy)
+    paramfile.save(P.from_flat(flat), heavy)
     spec = protocol.experiment("IV", elbow_deg=90.0, speed_deg_s=60.0)
     res = run(tmp_path, fast, mode="passive", duration=0.2, plant_params_path=heavy, name="h2", spec=spec)
     assert res.run.events[0].fault is Fault.REST_MISMATCH, res.summary["safety_events"]

@@ -1,7 +1,6 @@
 """The controller's model: the force laws in NumPy equal to JAX, the GH table, Pinocchio terms against MuJoCo,
 J^T against virtual work, and the rest prediction against the C-MuJoCo plant held by its brakes."""
 
-import dataclasses
 import math
 
 import jax
@@ -10,8 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from coexos_id.control import compensation as comp_lib
 from coexos_id.control.compensation import Compensator
+from coexos_id.control.identified import numpy_tree
 from coexos_id.experiments import protocol
 from coexos_id.model import build as model
 from coexos_id.model import kinematics, names
@@ -35,7 +34,7 @@ def test_play_update_in_numpy_equals_jax():
 def test_tissue_wrench_and_friction_in_numpy_equal_jax(default_params, sim_config):
     rng = np.random.default_rng(2)
     t = default_params.participant.tissue
-    tn = comp_lib.TissueArrays(**{f.name: np.asarray(getattr(t, f.name)) for f in dataclasses.fields(t)})
+    tn = numpy_tree(t)
     for cuff in (0, 1):
         R1 = np.linalg.qr(rng.normal(size=(3, 3)))[0]
         R2 = R1 @ _small_rot(rng.normal(0, 0.1, 3))
@@ -51,6 +50,31 @@ def test_tissue_wrench_and_friction_in_numpy_equal_jax(default_params, sim_confi
     f, _ = physics.smooth_friction(jnp.asarray(v), dr.coulomb_nm, dr.stribeck_nm, 0.05, 0.01)
     np.testing.assert_allclose(forcelaws.smooth_friction_force(v, np.asarray(dr.coulomb_nm), np.asarray(dr.stribeck_nm), 0.05, 0.01),
                                np.asarray(f), atol=1e-13)
+
+
+def test_girdle_spring_and_balance_in_numpy_equal_jax(default_params):
+    """The laws the controller shares with the MJX step (girdle towards Eq. 5 at the humeral elevation,
+    spring with preload, R2 balance spring): one function each, the same numbers in both namespaces."""
+    rng = np.random.default_rng(5)
+    sh, dr, sl = default_params.participant.shoulder, default_params.device.drives, default_params.device.sliders
+    l0, k = float(sh.l0_m), float(sh.girdle_stiffness_n_per_m)
+    for _ in range(20):
+        R = _small_rot(rng.normal(0, 1.2, 3))
+        q_gh = rng.normal(0, 0.02, 3)
+        phi = forcelaws.humeral_elevation_rad(R)
+        assert phi == pytest.approx(float(physics.humeral_elevation_rad(jnp.asarray(R))), abs=1e-15)
+        np.testing.assert_allclose(forcelaws.girdle_target_m(R, l0),
+                                   np.asarray(kinematics.gh_displacement_m(jnp.asarray(phi), l0)), atol=1e-15)
+        np.testing.assert_allclose(forcelaws.girdle_force(q_gh, forcelaws.girdle_target_m(R, l0), k),
+                                   np.asarray(physics.girdle_force(jnp.asarray(q_gh), jnp.asarray(R), sh.l0_m,
+                                                                   sh.girdle_stiffness_n_per_m)), atol=1e-9)
+        q = rng.normal(0, 0.05, 4)
+        np.testing.assert_allclose(forcelaws.spring_force(q, np.asarray(sl.stiffness_n_per_m), np.asarray(sl.preload_n)),
+                                   np.asarray(physics.spring_force(jnp.asarray(q), sl.stiffness_n_per_m, sl.preload_n)),
+                                   atol=1e-12)
+        q2 = float(rng.uniform(0, 2.5))
+        assert forcelaws.balance_spring_torque(q2, float(dr.balance_r2_nm)) == pytest.approx(
+            float(forcelaws.balance_spring_torque(jnp.asarray(q2), dr.balance_r2_nm, jnp)), abs=1e-13)
 
 
 def _small_rot(r):
@@ -253,7 +277,7 @@ def test_adapting_participant_holds_the_task_axis_and_yields_off_it(plant_sim):
     ``adapting`` (paper §5: participants adjust their posture to reduce constraint forces) as stiff
     about the task's elevation axis and ``k_off_task`` about the others (gravity off: the couple is
     the PD alone)."""
-    from coexos_id.control.simdevice import Participant
+    from coexos_id.control.sim.plant import Participant
     spec = protocol.experiment("IV", speed_deg_s=60.0, settle_s=0.2, hold_s=0.3)
     parts = {kind: Participant(kind, plant_sim, spec) for kind in ("active", "adapting")}
     m = plant_sim.mj

@@ -13,7 +13,7 @@ from coexos_id.cli import main as cli
 from coexos_id.control import canlog, cia402
 from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
 from coexos_id.control.session import SessionConfig, run_session
-from coexos_id.control.simdevice import FaultSpec
+from coexos_id.control.sim.faults import FaultSpec
 from coexos_id.data import trialio
 from coexos_id.experiments import protocol
 from coexos_id.model import names
@@ -79,10 +79,64 @@ def test_the_loop_thread_calls_no_jax_and_opens_no_file(watched):
 
 def test_control_modules_do_not_import_jax():
     code = ("import sys; import coexos_id.control.loop, coexos_id.control.bus, coexos_id.control.safety, "
-            "coexos_id.control.modes, coexos_id.control.compensation, coexos_id.control.cia402; "
+            "coexos_id.control.modes, coexos_id.control.compensation, coexos_id.control.cia402, "
+            "coexos_id.control.sim, coexos_id.physics.forcelaws; "
             "print('jax' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "False"
+
+
+_NO_JAX_SESSION = """
+import dataclasses, pickle, sys
+import can, numpy as np
+from coexos_id.control.bus import Master
+from coexos_id.control.compensation import Compensator
+from coexos_id.control.loop import ControlLoop, LoopConfig
+from coexos_id.control.modes import ControlLaw
+from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
+from coexos_id.control.safety import EStopInput, SafetyLayer
+from coexos_id.control.sim import LightPlant, SimDevice
+with open(sys.argv[1], "rb") as f:
+    model, q0 = pickle.load(f)
+prof = load_profile(DEFAULT_PROFILE, real_bus=False)
+prof = dataclasses.replace(prof, safety=dataclasses.replace(prof.safety, rest_check_s=0.02, soft_start_s=0.02,
+                                                             rest_tolerance_nm=50.0))
+law = ControlLaw(prof, "transparent", Compensator(model))
+law.comp.terms(q0, np.zeros(5), n_iter=40)
+device = SimDevice(prof, can.Bus(interface="virtual", channel="nojax"), LightPlant(q0), sync_time=True)
+device.start()
+estop = EStopInput(prof.estop.timeout_ms * 1e-3, prof.estop.required)
+master = Master(prof, can.Bus(interface="virtual", channel="nojax"), estop=estop, sync_time=True)
+loop = ControlLoop(prof, master, law, SafetyLayer(prof), LoopConfig(mode="transparent", duration_s=0.1,
+                   realtime=False, lockstep_wait_s=0.5), estop=estop)
+try:
+    master.connect()
+    master.configure()
+    master.start()
+    result = loop.run()
+finally:
+    master.close()
+    device.stop()
+print(result.run_cycles, len(result.events), "jax" in sys.modules)
+"""
+
+
+def test_building_and_running_the_controller_imports_no_jax(tmp_path, default_params):
+    """A Compensator built from the default parameters (given as the IdentifiedModel the parameter file
+    becomes), its control law and the loop against the light simulated device, in a fresh process:
+    the profile, the model, the equilibrium and every cycle run without JAX ever being imported."""
+    import pickle
+
+    from coexos_id.control.identified import IdentifiedModel
+    model = IdentifiedModel.from_params(default_params)
+    with open(tmp_path / "model.pkl", "wb") as f:
+        pickle.dump((model, protocol.reference(SPEC, 0.01)[0][0]), f)
+    out = subprocess.run([sys.executable, "-c", _NO_JAX_SESSION, str(tmp_path / "model.pkl")], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    run_cycles, n_events, jax_imported = out.stdout.split()[-3:]
+    assert int(run_cycles) == 50 and int(n_events) == 0          # 0.1 s at 500 Hz, no safety event
+    assert jax_imported == "False"
 
 
 def test_session_writes_a_trial_that_equals_the_loop_and_the_plant(watched, fast):
@@ -236,7 +290,7 @@ def test_cli_control_on_a_bus_without_drives_names_the_node(tmp_path, capsys):
 
 
 def test_bus_log_writes_every_frame_whatever_its_channel_name(tmp_path):
-    from coexos_id.control.bus import BusLog
+    from coexos_id.control.buslog import BusLog
     log = BusLog(tmp_path / "b.blf")
     for k, ch in enumerate(["coexos-sim-4f1a09873", "can0", None, 7]):
         log.on_message_received(can.Message(timestamp=1.0 + k, arbitration_id=0x181, data=bytes([k]), channel=ch))

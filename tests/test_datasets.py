@@ -19,9 +19,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from coexos_id.cli import main as cli
-from coexos_id.data import align as datasets_align
-from coexos_id.data import csv_import as datasets_csv
-from coexos_id.data import datasets, trialio
+from coexos_id.data import align, csv_import, csv_mapping, datasets, schema, trialio
+from coexos_id.data.problems import DatasetError, DatasetProblem
 from coexos_id.experiments import protocol
 from coexos_id.model import names
 
@@ -86,9 +85,9 @@ def make_dataset(root: Path, n_trials: int = 2) -> Path:
         cols, spec = synthetic_columns(k, exp)
         trialio.write_trial(root / "trials" / f"{tid}.parquet", cols, trial_meta(tid, spec))
         trials.append(trial_doc(tid, spec))
-    doc = {"format": datasets.FORMAT, "version": datasets.FORMAT_VERSION, "name": "test",
+    doc = {"format": schema.FORMAT, "version": schema.FORMAT_VERSION, "name": "test",
            "participants": [participant_doc()], "trials": trials}
-    (root / datasets.MANIFEST).write_text(json.dumps(doc, indent=1))
+    (root / schema.MANIFEST).write_text(json.dumps(doc, indent=1))
     return root
 
 
@@ -225,14 +224,14 @@ def test_time_going_backwards_and_gaps(valid_dataset, tmp_path):
 
 def test_manifest_problems_are_all_reported(valid_dataset, tmp_path):
     root = copy_dataset(valid_dataset, tmp_path / "ds")
-    doc = json.loads((root / datasets.MANIFEST).read_text())
+    doc = json.loads((root / schema.MANIFEST).read_text())
     doc["participants"][0]["height_m"] = 177                     # centimetres
     doc["participants"][0]["weight_g"] = 72000                   # unit in the field name
     doc["participants"].append({"id": "P02", "side": "up", "sex": "male"})
     doc["trials"][0]["participant"] = "P09"                      # unknown participant
     doc["trials"][1]["locked"] = ["P7"]
     doc["trials"].append(dict(doc["trials"][1], id="P01_I"))     # duplicate id
-    (root / datasets.MANIFEST).write_text(json.dumps(doc))
+    (root / schema.MANIFEST).write_text(json.dumps(doc))
     (root / "trials" / "stray.parquet").write_bytes((root / "trials" / "P01_I.parquet").read_bytes())
     probs = datasets.validate(root)
     text = "\n".join(map(str, probs))
@@ -243,7 +242,7 @@ def test_manifest_problems_are_all_reported(valid_dataset, tmp_path):
     assert "['P7'] not allowed" in text
     assert "'P01_I' appears 2 times" in text
     assert "stray.parquet: trial file not listed" in text
-    with pytest.raises(datasets.DatasetError) as err:
+    with pytest.raises(DatasetError) as err:
         datasets.load(root)
     assert len(err.value.problems) == len(probs)
 
@@ -253,12 +252,12 @@ def test_validate_command_exit_codes(valid_dataset, tmp_path, capsys):
     assert "ok (1 participant(s), 2 trial(s))" in capsys.readouterr().out
     root = copy_dataset(valid_dataset, tmp_path / "ds")
     (root / "trials" / "P01_IV.parquet").write_bytes(b"PAR1 not really")
-    (root / datasets.MANIFEST).write_text(
-        (root / datasets.MANIFEST).read_text().replace('"sample_rate_hz": 100.0', '"sample_rate_hz": NaN', 1))
+    (root / schema.MANIFEST).write_text(
+        (root / schema.MANIFEST).read_text().replace('"sample_rate_hz": 100.0', '"sample_rate_hz": NaN', 1))
     assert cli.main(["validate", str(root)]) == 1
     out = capsys.readouterr()
     assert "not valid JSON" in out.out and "1 problem(s)" in out.err
-    (root / datasets.MANIFEST).write_text((root / datasets.MANIFEST).read_text().replace("NaN", "100.0"))
+    (root / schema.MANIFEST).write_text((root / schema.MANIFEST).read_text().replace("NaN", "100.0"))
     assert cli.main(["validate", str(root)]) == 1
     assert "P01_IV.parquet: cannot be read as a trial" in capsys.readouterr().out
     assert cli.main(["validate", str(tmp_path / "nowhere")]) == 1
@@ -330,22 +329,22 @@ def corrupt(root: Path, kind: str, data, tid: str):
     if kind == "short":
         rewrite(root, tid, lambda c: {k: v[:5] for k, v in c.items()})
         return "only 5 row(s)", None, None
-    doc = json.loads((root / datasets.MANIFEST).read_text())
+    doc = json.loads((root / schema.MANIFEST).read_text())
     if kind == "manifest_participant":
         k = [t["id"] for t in doc["trials"]].index(tid)
         doc["trials"][k]["participant"] = data.draw(st.text(min_size=1, max_size=8).filter(lambda s: s != "P01"))
-        (root / datasets.MANIFEST).write_text(json.dumps(doc))
+        (root / schema.MANIFEST).write_text(json.dumps(doc))
         return "unknown participant", f"trial {tid}.participant", None
     # manifest_type: a participant field of the wrong type
     field = data.draw(st.sampled_from(["height_m", "weight_kg", "l0_m", "sex"]))
     doc["participants"][0][field] = data.draw(st.one_of(st.text(max_size=4), st.none(), st.booleans(),
                                                         st.lists(st.integers(), max_size=2)).filter(
         lambda v: v not in ("male", "female")))
-    (root / datasets.MANIFEST).write_text(json.dumps(doc))
+    (root / schema.MANIFEST).write_text(json.dumps(doc))
     return "", f"participant P01.{field}", None
 
 
-def _matches(p: datasets.Problem, text: str, column, row) -> bool:
+def _matches(p: DatasetProblem, text: str, column, row) -> bool:
     return (text in str(p) and (column is None or p.column == column)
             and (row is None or row in p.rows or p.n_rows > len(p.rows)))
 
@@ -377,7 +376,7 @@ def test_corrupted_datasets_are_always_reported(valid_dataset, tmp_path, data):
     for kind, (text, column, row) in applied:
         assert any(_matches(p, text, column, row) for p in problems), \
             f"{kind}: ({text!r}, {column}, {row}) not in\n" + "\n".join(map(str, problems))
-    with pytest.raises(datasets.DatasetError):
+    with pytest.raises(DatasetError):
         datasets.load(root)
 
 
@@ -387,7 +386,7 @@ def test_corrupted_datasets_are_always_reported(valid_dataset, tmp_path, data):
                         max_leaves=12))
 def test_arbitrary_manifest_json_never_crashes(tmp_path_factory, doc):
     root = tmp_path_factory.mktemp("m")
-    (root / datasets.MANIFEST).write_text(json.dumps(doc))
+    (root / schema.MANIFEST).write_text(json.dumps(doc))
     problems = datasets.validate(root)
     assert problems
 
@@ -409,7 +408,7 @@ def test_sync_pair_recovers_the_delay_to_a_fraction_of_a_sample(delay_ms):
     rng = np.random.default_rng(1)
     copy = np.interp(cols["time_s"] - delay_ms * 1e-3, cols["time_s"], cols["angle_R2_rad"])
     copy = copy + rng.normal(0.0, 1e-3, copy.size)                  # 1 mrad of analog noise
-    est = datasets_align.estimate_delay_pair(cols["time_s"], cols["angle_R2_rad"], copy)
+    est = align.estimate_delay_pair(cols["time_s"], cols["angle_R2_rad"], copy)
     assert est.reliable and est.method == "sync-pair"
     assert est.delay_s * 1e3 == pytest.approx(delay_ms, abs=0.3)     # a 10 ms sample period
 
@@ -417,13 +416,13 @@ def test_sync_pair_recovers_the_delay_to_a_fraction_of_a_sample(delay_ms):
 def test_sync_pair_without_motion_is_not_reliable():
     t = np.arange(500) / FS
     still = np.full(t.size, 0.7)
-    est = datasets_align.estimate_delay_pair(t, still, still + 1e-4 * np.random.default_rng(0).normal(size=t.size))
+    est = align.estimate_delay_pair(t, still, still + 1e-4 * np.random.default_rng(0).normal(size=t.size))
     assert not est.reliable
 
 
 def test_motion_model_estimate_is_never_marked_reliable():
     cols, _ = synthetic_columns(0)
-    est = datasets_align.estimate_delay_motion(cols["time_s"], cols["angle_R2_rad"], cols["d3_m"])
+    est = align.estimate_delay_motion(cols["time_s"], cols["angle_R2_rad"], cols["d3_m"])
     assert est.method == "motion-model" and not est.reliable
 
 
@@ -431,7 +430,7 @@ def test_shift_stream_undoes_a_delay():
     cols, _ = synthetic_columns(0)
     t = cols["time_s"]
     late = np.interp(t - 0.012, t, cols["angle_R2_rad"])
-    back = datasets_align.shift_stream(t, late, 0.012)
+    back = align.shift_stream(t, late, 0.012)
     inner = slice(5, -5)
     assert np.max(np.abs(back[inner] - cols["angle_R2_rad"][inner])) < 1e-4
 
@@ -481,9 +480,9 @@ def write_lab_export(tmp: Path, delay_s: float, with_sync: bool, t0: float = 3.0
 
 
 def _import(tmp, spec, align, new=True, tid="P01_I"):
-    part = datasets.ParticipantInfo("P01", "right", "male", 1.77, 72.0, 0.18) if new else None
-    req = datasets_csv.ImportRequest(tmp / "ds", tid, "P01", spec, part, align=align)
-    return datasets_csv.import_csv(tmp / "export.csv", tmp / "map.toml", req)
+    part = schema.ParticipantInfo("P01", "right", "male", 1.77, 72.0, 0.18) if new else None
+    req = csv_import.ImportRequest(tmp / "ds", tid, "P01", spec, part, align=align)
+    return csv_import.import_csv(tmp / "export.csv", tmp / "map.toml", req)
 
 
 def test_csv_import_converts_units_and_estimates_the_daq_delay(tmp_path):
@@ -525,7 +524,7 @@ def test_csv_import_refuses_bad_data_and_names_every_problem(tmp_path):
     lines[10] = ";".join(cells)
     lines[20] = lines[19]                                        # duplicated row (data row 18)
     (tmp_path / "export.csv").write_text("\n".join(lines) + "\n")
-    with pytest.raises(datasets.DatasetError) as err:
+    with pytest.raises(DatasetError) as err:
         _import(tmp_path, spec, align=False)
     text = "\n".join(map(str, err.value.problems))
     assert "column d3_m, row 8: 1 non-finite" in text and "column time_s, row 18: 1 duplicated" in text
@@ -538,8 +537,8 @@ def test_mapping_errors_name_the_entry(tmp_path):
     bad = text.replace('to = "d3_m", unit = "mm"', 'to = "d3_m", unit = "deg"').replace(
         'd1_m = 0.0', 'd1_m = 0.0\nd9_m = 1.0')
     (tmp_path / "bad.toml").write_text(bad)
-    with pytest.raises(datasets_csv.MappingError) as err:
-        datasets_csv.read_mapping(tmp_path / "bad.toml")
+    with pytest.raises(csv_mapping.MappingError) as err:
+        csv_mapping.read_mapping(tmp_path / "bad.toml")
     msg = str(err.value)
     assert "'DW3 [mm]'" in msg and "unit 'deg' is a unit of angle; d3_m needs one of length" in msg
     assert "[fill] 'd9_m' is not a data column" in msg
@@ -562,10 +561,10 @@ def test_import_csv_command_and_existing_trial(tmp_path, capsys):
 
 def test_bundled_example_mapping_imports(tmp_path):
     """datasets/examples: the documented mapping reads the documented CSV."""
-    info, imp = datasets_csv.import_csv(
+    info, imp = csv_import.import_csv(
         EXAMPLES / "lab_export.csv", EXAMPLES / "lab_mapping.toml",
-        datasets_csv.ImportRequest(tmp_path / "ds", "EX_I", "EX", protocol.experiment("I"),
-                                   datasets.ParticipantInfo("EX", "right", "male", 1.77, 72.0, 0.18)))
+        csv_import.ImportRequest(tmp_path / "ds", "EX_I", "EX", protocol.experiment("I"),
+                                   schema.ParticipantInfo("EX", "right", "male", 1.77, 72.0, 0.18)))
     assert datasets.validate(tmp_path / "ds") == []
     assert imp.estimates["daq"].reliable
     doc = json.loads((EXAMPLES / "lab_export.truth.json").read_text())
@@ -584,8 +583,8 @@ def test_arbitrary_mapping_files_give_a_mapping_error(tmp_path_factory, doc):
     path = tmp_path_factory.mktemp("map") / "m.toml"
     path.write_text(tomli_w.dumps({"format": "coexos-id/csv-mapping", "version": 1, **doc}))
     try:
-        datasets_csv.read_mapping(path)
-    except datasets_csv.MappingError as e:
+        csv_mapping.read_mapping(path)
+    except csv_mapping.MappingError as e:
         assert str(path) in str(e)
 
 

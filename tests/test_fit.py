@@ -5,18 +5,28 @@ the data is simulated with the same time step as the fit, with sensor noise adde
 """
 
 import dataclasses
+import functools
 import logging
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from coexos_id.experiments import protocol
 from coexos_id.experiments import simulate as experiments
-from coexos_id.identify import residuals as F
-from coexos_id.identify import run as fitting
-from coexos_id.model import params as P
+from coexos_id.identify import optimize, problem, residuals, results, uncertainty
+from coexos_id.identify.config import (
+    DEVICE_PREFIXES,
+    PARTICIPANT_PREFIXES,
+    FitConfig,
+    FitError,
+)
+from coexos_id.identify.run import run_fit
+from coexos_id.model import paramfile, params
 from coexos_id.physics.forces import default_sim_config
 
 # Not drives.R2.coulomb_nm: the torque sensors sit on the output side of the gears, and the fit's
@@ -32,10 +42,10 @@ BUNDLED = Path(__file__).resolve().parent.parent / "datasets" / "bundled" / "dat
 
 def _truth(seed=20261213):
     rng = np.random.default_rng(seed)
-    flat = P.to_flat(P.default_params())
+    flat = params.to_flat(params.default_params())
     for n in FITTED_DEVICE + FITTED_PARTICIPANT:
         flat[n] *= rng.uniform(0.8, 1.25)
-    return P.from_flat(flat)
+    return params.from_flat(flat)
 
 
 def _trials(sim, truth, experiments_, seed):
@@ -52,7 +62,7 @@ def _trials(sim, truth, experiments_, seed):
         for j in range(1, 6):
             cols[f"torque_R{j}_nm"] = cols[f"torque_R{j}_nm"] + rng.normal(0, NOISE_T, cols["time_s"].shape)
         cond = spec.condition()
-        out.append(fitting.RawTrial(e, "p01", cols, np.asarray(cond.lock), np.asarray(cond.strapped), e))
+        out.append(problem.RawTrial(e, "p01", cols, np.asarray(cond.lock), np.asarray(cond.strapped), e))
     return out
 
 
@@ -60,17 +70,17 @@ def _trials(sim, truth, experiments_, seed):
 def recovery(fit_sim):
     truth = _truth()
     trials = _trials(fit_sim, truth, ("I", "III"), seed=7)
-    cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
+    cfg = FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
                             torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd",
                             reweight_channels=True)
-    result = fitting.run_fit(trials, cfg, progress=False, sim=fit_sim)
+    result = run_fit(trials, cfg, progress=False, sim=fit_sim)
     return truth, result, cfg
 
 
 def _relative_errors(recovery):
     truth, res, _ = recovery
-    flat = P.to_flat(truth)
+    flat = params.to_flat(truth)
     got = dict(zip(res.layout.labels(), res.x))
     rel = {n: abs(got[lab] - flat[n]) / abs(flat[n])
            for lab in res.layout.labels() for n in [lab.split("/")[-1]]}
@@ -102,7 +112,7 @@ def test_fit_reaches_the_optimum(recovery, fit_sim):
     if noise:
         cfg = dataclasses.replace(cfg, reweight_channels=False, displacement_noise_m=noise["displacement_m"],
                                   torque_noise_nm=noise["torque_nm"])
-    at_truth = fitting.build_problem(res.trials, cfg, base=truth, sim=fit_sim).cost()
+    at_truth = problem.build_problem(res.trials, cfg, base=truth, sim=fit_sim).cost()
     n = np.count_nonzero(res.residuals_by_trial)           # padding carries zero weight
     end = res.cost_history[-1]
     print(f"end cost {end:.1f}, at the truth {at_truth:.1f}, noise floor {n / 2:.0f}; history",
@@ -118,26 +128,26 @@ def test_fit_reaches_the_optimum(recovery, fit_sim):
 def test_recipe_refuses_drive_friction_bad_start_transients_and_bad_considered_parameters(fit_sim, tmp_path):
     """The fit's drives carry no gear friction (it acts behind the torque sensors): asking to fit it is an error;
     so are a negative start transient and [fit.consider] entries that are unknown, fitted or not positive."""
-    raw = fitting.RawTrial("t1", "p01", {}, np.zeros(6), np.ones(2), "I")
-    cfg = fitting.FitConfig(device=("sliders.P3.stiffness_n_per_m", "drives.R2.coulomb_nm"), participant=(),
+    raw = problem.RawTrial("t1", "p01", {}, np.zeros(6), np.ones(2), "I")
+    cfg = FitConfig(device=("sliders.P3.stiffness_n_per_m", "drives.R2.coulomb_nm"), participant=(),
                             fit_offsets=False)
-    with pytest.raises(fitting.FitError, match=r"drives\.R2\.coulomb_nm: .*cannot be fitted"):
-        fitting.build_problem([raw], cfg, sim=fit_sim)
-    with pytest.raises(fitting.FitError, match="start_transient_s"):
-        fitting.build_problem([raw], dataclasses.replace(cfg, device=FITTED_DEVICE, start_transient_s=-1.0),
+    with pytest.raises(FitError, match=r"drives\.R2\.coulomb_nm: .*cannot be fitted"):
+        problem.build_problem([raw], cfg, sim=fit_sim)
+    with pytest.raises(FitError, match="start_transient_s"):
+        problem.build_problem([raw], dataclasses.replace(cfg, device=FITTED_DEVICE, start_transient_s=-1.0),
                               sim=fit_sim)
     for consider, msg in (((("geometry.d9_m", 0.002),), "unknown parameter 'geometry.d9_m'"),
                           ((("sliders.P3.stiffness_n_per_m", 2.0),), "is fitted"),
                           ((("drives.R2.armature_kg_m2", 0.1),), "cannot be considered")):
-        with pytest.raises(fitting.FitError, match=msg):
-            fitting.build_problem([raw], dataclasses.replace(cfg, device=FITTED_DEVICE, consider=consider),
+        with pytest.raises(FitError, match=msg):
+            problem.build_problem([raw], dataclasses.replace(cfg, device=FITTED_DEVICE, consider=consider),
                                   sim=fit_sim)
     recipe = tmp_path / "r.toml"
     recipe.write_text('[fit]\nmax_iterations = 2\n[fit.consider]\n"geometry.d0_m" = -0.002\n')
-    with pytest.raises(fitting.FitError, match=r"r\.toml: \[fit\.consider\] must be a table"):
-        fitting.FitConfig.load(recipe)
+    with pytest.raises(FitError, match=r"r\.toml: \[fit\] consider: must be a table"):
+        FitConfig.load(recipe)
     recipe.write_text('[fit]\n[fit.consider]\n"geometry.d0_m" = 0.002\n"arm.forearm_length_m" = 5e-3\n')
-    assert fitting.FitConfig.load(recipe).consider == (("arm.forearm_length_m", 0.005), ("geometry.d0_m", 0.002))
+    assert FitConfig.load(recipe).consider == (("arm.forearm_length_m", 0.005), ("geometry.d0_m", 0.002))
 
 
 def test_recovers_spring_and_tissue(recovery):
@@ -160,7 +170,7 @@ def test_confidence_intervals_cover_the_truth(recovery):
     is test_recovery_and_coverage_over_repeated_seeds.
     """
     truth, res, _ = recovery
-    flat = P.to_flat(truth)
+    flat = params.to_flat(truth)
     lo, hi = res.ci95
     t = np.array([flat[lab.split("/")[-1]] for lab in res.layout.labels()])
     covered = (lo <= t) & (t <= hi)
@@ -191,12 +201,12 @@ def test_held_out_trial_d3_error(recovery, fit_sim):
 
 def test_outputs_are_complete_and_loadable(recovery, tmp_path):
     _, res, cfg = recovery
-    paths = fitting.write_results(res, cfg, tmp_path / "fit")
-    p = P.load(paths["params"])
+    paths = results.write_results(res, cfg, tmp_path / "fit")
+    p = paramfile.load(paths["params"])
     assert float(p.device.sliders.stiffness_n_per_m[2]) == pytest.approx(res.x[0])
     assert (tmp_path / "fit" / "report" / "report.html").read_text().count("<img") >= 4
     with pytest.raises(FileExistsError):
-        fitting.write_results(res, cfg, tmp_path / "fit")
+        results.write_results(res, cfg, tmp_path / "fit")
 
 
 def test_central_difference_jacobians_match_the_exact_ones(fit_sim):
@@ -209,11 +219,11 @@ def test_central_difference_jacobians_match_the_exact_ones(fit_sim):
     raw = dataclasses.replace(raw, columns={k: v[:100] for k, v in raw.columns.items()})
     out = {}
     for mode in ("loop", "fd"):
-        cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
+        cfg = FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                                 max_iterations=0, jacobian=mode, intervals="gauss-newton",
                                 displacement_noise_m=NOISE_D, torque_noise_nm=NOISE_T,
                                 timestep_s=0.001, substeps=10)
-        out[mode] = fitting.run_fit([raw], cfg, progress=False, sim=fit_sim)
+        out[mode] = run_fit([raw], cfg, progress=False, sim=fit_sim)
     a, b = out["loop"], out["fd"]
     print("singular values exact", a.singular_values, "fd", b.singular_values)
     np.testing.assert_allclose(b.singular_values, a.singular_values, rtol=1e-3)
@@ -233,7 +243,7 @@ def test_optax_minimiser_finds_the_least_squares_solution():
     want = np.linalg.lstsq(A, b, rcond=None)[0]
 
     class Linear:
-        layout = F.FitLayout((), (), (), (), (), ())
+        layout = residuals.FitLayout((), (), (), (), (), ())
         calls = 0
         nan_at = None
 
@@ -244,18 +254,23 @@ def test_optax_minimiser_finds_the_least_squares_solution():
                 r = r * np.nan
             return r, A.copy(), r[None]
 
-    cfg = fitting.FitConfig(optimizer="adam", learning_rate=0.05, max_iterations=3000, tolerance=1e-12)
+    cfg = FitConfig(optimizer="adam", learning_rate=0.05, max_iterations=3000, tolerance=1e-12)
     pb = Linear()
     u0 = np.zeros(3)
     r0, J0, rt0 = pb.evaluate(u0)
-    u, r, J, r_t, history, it, converged = fitting._optax_minimize(pb, cfg, u0, r0, J0, rt0, [0.5 * r0 @ r0], 0,
-                                                                   lambda *a: None, None)
+    minimize = lambda pb, r0, J0, rt0: optimize.optax_minimize(
+        lambda u, jacobian: pb.evaluate(u), u0, r0, J0, rt0, optimizer=cfg.optimizer,
+        learning_rate=cfg.learning_rate, iterations=cfg.max_iterations, tolerance=cfg.tolerance,
+        history=[0.5 * r0 @ r0])
+    st = minimize(pb, r0, J0, rt0)
+    u, r, history = st.u, st.r, st.history
     np.testing.assert_allclose(u, want, atol=1e-3)
-    assert converged and it < cfg.max_iterations - 1            # stopped by the 10-iteration rule
+    assert st.converged and st.iterations < cfg.max_iterations  # stopped by the patience rule
     assert 0.5 * float(r @ r) == pytest.approx(min(history))     # the best point, not the last
     pb = Linear()
     pb.nan_at = 30
-    u, r, *_ = fitting._optax_minimize(pb, cfg, u0, r0, J0, rt0, [0.5 * r0 @ r0], 0, lambda *a: None, None)
+    st = minimize(pb, r0, J0, rt0)
+    u, r = st.u, st.r
     assert np.all(np.isfinite(u)) and np.all(np.isfinite(r))     # diverged at call 30: the best point stays
     assert 0.5 * float(r @ r) < 0.5 * float(r0 @ r0)
 
@@ -284,9 +299,9 @@ def test_levenberg_marquardt_guards_exploding_jacobians():
     u0 = np.array([-1.2, 1.0])
     for explode, fd_step, reaches in ((False, 1e-2, True), (True, 1e-2, True), (True, 0.0, False)):
         pb = Rosenbrock(explode)
-        cfg = fitting.FitConfig(tolerance=1e-12, fd_step=fd_step, max_step=0.0)
+        cfg = FitConfig(tolerance=1e-12, fd_step=fd_step, max_step=0.0)
         r0, J0, rt0 = pb.evaluate(u0, "recipe")
-        st = fitting.levenberg_marquardt(pb, cfg, u0, r0, J0, rt0, iterations=100)
+        st = optimize.fit_levenberg_marquardt(pb, cfg, u0, r0, J0, rt0, iterations=100)
         print("explode", explode, "fd_step", fd_step, "u", st.u, "iterations", st.iterations, "fd", st.n_fd)
         assert type(st.converged) is bool and st.history == sorted(st.history, reverse=True)
         assert np.allclose(st.u, 1.0, atol=1e-4) == reaches
@@ -303,24 +318,24 @@ def test_fit_with_an_optax_optimiser(fit_sim, tmp_path):
     recipe = tmp_path / "adam.toml"
     recipe.write_text('[fit]\noptimizer = "adam"\nlearning_rate = 0.05\nmax_iterations = 4\n'
                       'jacobian = "fd"\nfit_offsets = false\nintervals = "gauss-newton"\n')
-    cfg = dataclasses.replace(fitting.FitConfig.load(recipe), device=FITTED_DEVICE, participant=FITTED_PARTICIPANT,
+    cfg = dataclasses.replace(FitConfig.load(recipe), device=FITTED_DEVICE, participant=FITTED_PARTICIPANT,
                               displacement_noise_m=NOISE_D, torque_noise_nm=NOISE_T)
-    res = fitting.run_fit([raw], cfg, progress=False, sim=fit_sim)
+    res = run_fit([raw], cfg, progress=False, sim=fit_sim)
     h = res.cost_history
     print("adam history", np.round(h, 1))
     assert len(h) == 5 and res.iterations == 4
     assert np.all(np.diff(h) < 0) and h[-1] < 0.98 * h[0]       # 1,568 -> 1,516 measured
     assert 0.5 * float(np.sum(res.residuals_by_trial ** 2)) == pytest.approx(min(h))
-    doc = fitting.results_document(res, cfg)
+    doc = results.results_document(res, cfg)
     assert doc["diagnostics"]["config"]["optimizer"] == "adam"
 
 
 def test_a_precision_other_than_the_recipes_is_named(fit_sim, caplog):
     """The recipe's ``x64`` is a process setting: a fit run from Python without it set says so."""
     from coexos_id.data import datasets
-    trials = fitting.raw_trials_from_dataset(datasets.load(BUNDLED))[:1]
-    with caplog.at_level(logging.WARNING, logger="coexos_id.identify.residuals"):
-        pb = fitting.build_problem(trials, fitting.FitConfig(x64=False, fit_offsets=False), sim=fit_sim)
+    trials = problem.raw_trials_from_dataset(datasets.load(BUNDLED))[:1]
+    with caplog.at_level(logging.WARNING, logger="coexos_id.identify"):
+        pb = problem.build_problem(trials, FitConfig(x64=False, fit_offsets=False), sim=fit_sim)
     assert "asks for float32 but JAX runs in float64" in caplog.text
     assert "jaxsetup.configure(x64=False)" in caplog.text
     assert pb.u0.dtype == np.float64
@@ -329,31 +344,31 @@ def test_a_precision_other_than_the_recipes_is_named(fit_sim, caplog):
 def test_bad_recipes_are_refused(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[fit]\ndevice = ["sliders.P9.*"]\n')
-    with pytest.raises(fitting.FitError, match="matches no parameter"):
-        fitting.run_fit([fitting.RawTrial("t", "p", {}, np.zeros(6), np.ones(2))], fitting.FitConfig.load(bad))
+    with pytest.raises(FitError, match="matches no parameter"):
+        run_fit([problem.RawTrial("t", "p", {}, np.zeros(6), np.ones(2))], FitConfig.load(bad))
     bad.write_text('[fit]\nmax_iteration = 3\n')
-    with pytest.raises(fitting.FitError, match="unknown key"):
-        fitting.FitConfig.load(bad)
+    with pytest.raises(FitError, match="unknown key"):
+        FitConfig.load(bad)
     bad.write_text('[fit]\noptimizer = "newton"\n')
-    with pytest.raises(fitting.FitError, match="bad.toml: .fit. optimizer must be one of"):
-        fitting.FitConfig.load(bad)
+    with pytest.raises(FitError, match=r"bad.toml: \[fit\] optimizer: 'newton': choose one of"):
+        FitConfig.load(bad)
 
 
 def test_prior_files_are_read_with_their_cohort_spread(tmp_path):
     """``--prior``: the parameters and each participant parameter's cohort std; a bad spread is named."""
-    good = P.save(P.default_params(), tmp_path / "prior.json", extra={"cohort": {
+    good = paramfile.save(params.default_params(), tmp_path / "prior.json", extra={"cohort": {
         "tissue.upper_arm.elastic_n_per_m": {"mean": 120.0, "std": 12.5, "unit": "N/m"},
         "shoulder.l0_m": {"mean": 0.18, "std": None, "unit": "m"}}})
-    p, std = fitting.load_prior(good)
+    p, std = results.load_prior(good)
     assert std == {"tissue.upper_arm.elastic_n_per_m": 12.5}
-    assert P.to_flat(p) == P.to_flat(P.default_params())
-    bad = P.save(P.default_params(), tmp_path / "bad.json", extra={"cohort": {
+    assert params.to_flat(p) == params.to_flat(params.default_params())
+    bad = paramfile.save(params.default_params(), tmp_path / "bad.json", extra={"cohort": {
         "shoulder.l0_m": {"mean": 0.18, "std": "wide", "unit": "m"}}})
-    with pytest.raises(fitting.FitError, match=r"bad.json: cohort.shoulder.l0_m.std must be a non-negative"):
-        fitting.load_prior(bad)
-    worse = P.save(P.default_params(), tmp_path / "worse.json", extra={"cohort": [1, 2]})
-    with pytest.raises(fitting.FitError, match="worse.json: 'cohort' must map"):
-        fitting.load_prior(worse)
+    with pytest.raises(FitError, match=r"bad.json: cohort.shoulder.l0_m.std must be a non-negative"):
+        results.load_prior(bad)
+    worse = paramfile.save(params.default_params(), tmp_path / "worse.json", extra={"cohort": [1, 2]})
+    with pytest.raises(FitError, match="worse.json: 'cohort' must map"):
+        results.load_prior(worse)
 
 
 def test_sandwich_intervals_are_honest_for_correlated_residuals():
@@ -378,8 +393,8 @@ def test_sandwich_intervals_are_honest_for_correlated_residuals():
         beta = -np.linalg.lstsq(Jl, r, rcond=None)[0]
         res = r + Jl @ beta
         est.append(beta)
-        sd_gn.append(np.sqrt(np.diag(F.covariance(Jl, res, 2)[0])))
-        sd_hac.append(np.sqrt(np.diag(F.covariance_hac(Jl, res, n_t, m)[0])))
+        sd_gn.append(np.sqrt(np.diag(uncertainty.covariance(Jl, res, 2)[0])))
+        sd_hac.append(np.sqrt(np.diag(uncertainty.covariance_hac(Jl, res, n_t, m)[0])))
     true_sd = np.std(est, axis=0)
     ratio_gn = np.median(sd_gn, axis=0) / true_sd
     ratio_hac = np.median(sd_hac, axis=0) / true_sd
@@ -389,30 +404,30 @@ def test_sandwich_intervals_are_honest_for_correlated_residuals():
 
 
 def test_considered_setup_error_moves_the_fit_as_predicted(recovery, fit_sim):
-    """A set-up measured 0.5 mm off moves the estimates as ``fitting.consider_shifts`` says; first order does not.
+    """A set-up measured 0.5 mm off moves the estimates as ``uncertainty.consider_shifts`` says; first order does not.
 
     Data from the truth with d0 (R2 above the GH) 0.5 mm higher than the fit holds it, the same noise:
     the refit's move against the consider analysis's -1 sd refit (the fit's d0 0.5 mm below what made
-    the data) and against the first-order shift of ``fit.consider_covariance``.  Compared on l0 and
+    the data) and against the first-order shift of ``uncertainty.consider_covariance``.  Compared on l0 and
     P3's Coulomb friction; the P3 spring and the tissue in series with it sit in a valley (singular
     value 0.026 of 100) along which no short refit says where it ends.
     """
     truth, res, cfg = recovery
     sd = 5e-4
     cfg = dataclasses.replace(cfg, reweight_channels=False, consider=(("geometry.d0_m", sd),))
-    pb = fitting.build_problem(res.trials, cfg, sim=fit_sim, u_start=res.u)
-    shifts, labels, _ = fitting.consider_shifts(pb, res.u, cfg)
+    pb = problem.build_problem(res.trials, cfg, sim=fit_sim, u_start=res.u)
+    shifts, labels, _ = uncertainty.consider_shifts(pb, res.u, cfg)
     assert labels == ["p01/geometry.d0_m"] and shifts.shape == (4, 2)
-    flat = P.to_flat(truth)
+    flat = params.to_flat(truth)
     flat["geometry.d0_m"] += sd
-    shifted = _trials(fit_sim, P.from_flat(flat), ("I", "III"), seed=7)
-    refit = fitting.run_fit(shifted, dataclasses.replace(cfg, max_iterations=8), progress=False,
+    shifted = _trials(fit_sim, params.from_flat(flat), ("I", "III"), seed=7)
+    refit = run_fit(shifted, dataclasses.replace(cfg, max_iterations=8), progress=False,
                             sim=fit_sim, u_start=res.u)
     moved, predicted = refit.u - res.u, shifts[:, 1]
     _, J, _ = pb.evaluate(res.u, "recipe")
-    C = 0.5 * (fitting.with_fixed_shift(pb, "geometry.d0_m", sd).evaluate(res.u)[0]
-               - fitting.with_fixed_shift(pb, "geometry.d0_m", -sd).evaluate(res.u)[0])
-    first_order = F.consider_covariance(J, C[:, None])[1][:, 0] * -1.0
+    C = 0.5 * (pb.with_fixed_shift("geometry.d0_m", sd).evaluate(res.u)[0]
+               - pb.with_fixed_shift("geometry.d0_m", -sd).evaluate(res.u)[0])
+    first_order = uncertainty.consider_covariance(J, C[:, None])[1][:, 0] * -1.0
     sd_u = np.sqrt(np.diag(res.cov_u))
     print("move in sd of the estimate: refit", moved / sd_u, "consider, -1 sd", predicted / sd_u,
           "+1 sd", shifts[:, 0] / sd_u, "first order", first_order / sd_u)
@@ -426,7 +441,7 @@ def test_considered_setup_error_moves_the_fit_as_predicted(recovery, fit_sim):
     assert list(considered["parameters"]) == ["p01/geometry.d0_m"]
     assert considered["sd_inflation"][k[1]] > 3 and min(considered["sd_inflation"]) >= 1.0
     lo, hi = refit.ci95
-    print("l0 interval with d0 considered", lo[k[1]], hi[k[1]], "truth", P.to_flat(truth)["shoulder.l0_m"])
+    print("l0 interval with d0 considered", lo[k[1]], hi[k[1]], "truth", params.to_flat(truth)["shoulder.l0_m"])
 
 
 def test_consider_covariance_carries_the_error_of_parameters_held_fixed():
@@ -434,7 +449,7 @@ def test_consider_covariance_carries_the_error_of_parameters_held_fixed():
 
     Linear model y = A theta + B s + noise, s drawn around its measured value on every draw but held at
     the measurement by the fit (as the set-up d0 and strap positions are): the spread of the estimate
-    over draws against s^2 (J^T J)^-1 alone and with ``fit.consider_covariance``.
+    over draws against s^2 (J^T J)^-1 alone and with ``uncertainty.consider_covariance``.
     """
     rng = np.random.default_rng(11)
     t = np.linspace(0, 1, 200)
@@ -450,7 +465,7 @@ def test_consider_covariance_carries_the_error_of_parameters_held_fixed():
     spread = np.std(est, axis=0)
     J, C = A / sigma, (B / sigma) * sd_s                          # weighted residual (A th + B s - y) / sigma
     gn = np.linalg.inv(J.T @ J)                                   # noise alone (s^2 = 1 by construction)
-    extra, G = F.consider_covariance(J, C)
+    extra, G = uncertainty.consider_covariance(J, C)
     np.testing.assert_allclose(G, -np.linalg.lstsq(A, B, rcond=None)[0] * sd_s, rtol=1e-9)
     pred_gn, pred = np.sqrt(np.diag(gn)), np.sqrt(np.diag(gn + extra))
     print("spread", spread, "noise alone", pred_gn, "with consider", pred)
@@ -468,7 +483,7 @@ def test_feedforward_reference_inverts_the_drive_loop():
     qd, qdd = np.gradient(q, dt, axis=0), np.gradient(np.gradient(q, dt, axis=0), dt, axis=0)
     torque = 3.0 * np.cos(3 * t)[:, None] * np.arange(1, 6)
     arm = np.full(5, 0.5)
-    E, Ed = F.drive_feedforward_basis(q, qd, qdd, torque, arm, cfg, dt)
+    E, Ed = residuals.drive_feedforward_basis(q, qd, qdd, torque, arm, cfg, dt)
     visc, coul, strib = np.full(5, 2.0), np.full(5, 1.5), np.full(5, 0.4)
     e = E[0] + visc * E[1] + coul * E[2] + strib * E[3]
     ed = Ed[0] + visc * Ed[1] + coul * Ed[2] + strib * Ed[3]
@@ -481,6 +496,45 @@ def test_feedforward_reference_inverts_the_drive_loop():
     assert np.max(np.abs(e)) > 1e-4                                      # a real lag: > 0.1 mrad
 
 
+@functools.cache
+def _fitted_bounds():
+    """Every name a recipe can fit (device and participant parameters, the channel delays) and its bounds."""
+    names = ([n for n in params.flat_names() if n.startswith(DEVICE_PREFIXES + PARTICIPANT_PREFIXES)]
+             + list(residuals.OFFSET_NAMES))
+    return names, *residuals.bounds(names)
+
+
+@settings(max_examples=50, deadline=None)
+@given(data=st.data())
+def test_bound_transforms_map_inside_the_bounds_and_back(data):
+    """The fit's transforms over every fitted name's bounds: any unconstrained value maps inside them, and
+    back to itself.
+
+    ``to_physical`` (scaled sigmoid) of any ``u`` lies in [lo, hi] -- a parameter set that
+    ``params.check`` accepts -- and ``to_unconstrained(to_physical(u)) == u`` up to the conditioning
+    of the logit, ``eps e^|u|`` (|u| <= 20, where the sigmoid is not saturated; measured: at most
+    1.5e-7 at 20).
+    """
+    names, lo, hi = _fitted_bounds()
+    u = data.draw(arrays(np.float64, len(names), elements=st.floats(-1e4, 1e4)), label="u")
+    x = np.asarray(residuals.to_physical(u, lo, hi))
+    assert np.all((lo <= x) & (x <= hi)), [(n, a, v, b) for n, a, v, b in zip(names, lo, x, hi) if not a <= v <= b]
+    model = [j for j, n in enumerate(names) if n not in residuals.OFFSET_NAMES]
+    params.check(params.with_values(params.default_params(), [names[j] for j in model], x[model]))
+    w = data.draw(arrays(np.float64, len(names), elements=st.floats(-20.0, 20.0)), label="moderate u")
+    back = residuals.to_unconstrained(np.asarray(residuals.to_physical(w, lo, hi)), lo, hi)
+    np.testing.assert_array_less(np.abs(back - w), 1e-13 + 1e-14 * np.exp(np.abs(w)))
+
+
+def test_bound_transforms_keep_the_default_values():
+    """Physical -> unconstrained -> physical is the identity at the default values (and zero delays)."""
+    names, lo, hi = _fitted_bounds()
+    flat = params.to_flat(params.default_params())
+    x0 = np.array([flat.get(n, 0.0) for n in names])
+    again = np.asarray(residuals.to_physical(residuals.to_unconstrained(x0, lo, hi), lo, hi))
+    np.testing.assert_array_less(np.abs(again - x0), 1e-9 * np.abs(x0) + 1e-9 * (hi - lo))
+
+
 @pytest.mark.slow
 def test_recovery_and_coverage_over_repeated_seeds(fit_sim):
     """Issue 4's criteria over fresh truths and noise: springs 2 %, friction 10 %, CIs cover >= 90 %.
@@ -489,16 +543,16 @@ def test_recovery_and_coverage_over_repeated_seeds(fit_sim):
     11 of 12 intervals cover (seed 202 misses l0 by 0.2 %), errors <= 0.27 %; the three fits take
     about 2.3 min on the 2-core VM, so CI runs it (before: 12 of 12 with reweighting, 16-19 min,
     skipped unless asked; fit/README.md "Drive friction")."""
-    cfg = fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
+    cfg = FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
                             torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd",
                             reweight_channels=True)
     covered, rel = [], []
     for truth_seed, noise_seed in ((101, 11), (202, 22), (303, 33)):
         truth = _truth(truth_seed)
-        res = fitting.run_fit(_trials(fit_sim, truth, ("I", "III"), seed=noise_seed), cfg, progress=False,
+        res = run_fit(_trials(fit_sim, truth, ("I", "III"), seed=noise_seed), cfg, progress=False,
                               sim=fit_sim)
-        flat = P.to_flat(truth)
+        flat = params.to_flat(truth)
         t = np.array([flat[lab.split("/")[-1]] for lab in res.layout.labels()])
         lo, hi = res.ci95
         covered.append((lo <= t) & (t <= hi))

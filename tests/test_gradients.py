@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from coexos_id.experiments import protocol
-from coexos_id.model import params as P
+from coexos_id.model import params
 
 SECONDS = 0.3
 
@@ -33,14 +33,14 @@ def problem(sim, default_params, sim_config):
     cond = protocol.experiment("III").condition()
     # At the defaults P4 sticks for the whole 0.3 s (its breakaway exceeds the forearm's axial
     # load), which leaves its parameters almost no influence to check: lower its friction so it slides.
-    flat = P.to_flat(default_params)
+    flat = params.to_flat(default_params)
     flat.update({"sliders.P4.coulomb_n": 0.3, "sliders.P4.stribeck_n": 0.1})
-    point = P.from_flat(flat)
-    names = P.identified_names(point)
+    point = params.from_flat(flat)
+    names = params.identified_names(point)
     theta0 = jnp.array([flat[n] for n in names])
 
     def outputs(theta):
-        p = P.with_values(point, names, theta)
+        p = params.with_values(point, names, theta)
         tr = sim.rollout(p, cond, q, qd, sim_config)
         # passive joints [mm, mrad] and torque sensors [N*m]: what the fit compares with data
         return jnp.concatenate([tr.qpos[:, list(sim.idx.passive_qpos)].ravel() * 1e3, tr.torque_sensor_nm.ravel()])
@@ -52,7 +52,7 @@ def problem(sim, default_params, sim_config):
 
 def test_forward_mode_matches_central_differences(problem, default_params):
     names, theta0, f, jvp = problem
-    scale = {n: s.scale for n, _, s, _ in P._flat_entries(default_params)}
+    scale = {n: s.scale for n, s in zip(names, params.specs_of(names, default_params))}
     worst = []
     for i, name in enumerate(names):
         h = 1e-5 * max(abs(float(theta0[i])), scale[name])

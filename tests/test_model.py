@@ -72,12 +72,12 @@ def test_xml_defaults_equal_the_reference_participant(default_params):
 def test_apply_changes_mjx_model_like_numpy(default_params):
     import jax
 
-    from coexos_id.model import params as P
-    flat = P.to_flat(default_params)
+    from coexos_id.model import params
+    flat = params.to_flat(default_params)
     flat["arm.upper_arm_length_m"] = 0.31
     flat["geometry.d0_m"] = 0.04
     flat["drives.R3.armature_kg_m2"] = 0.9
-    p = P.from_flat(flat)
+    p = params.from_flat(flat)
     m = model.base_model()
     mx = jax.jit(lambda p: model.apply(model.put_model(m), m, p))(p)
     mn = model.apply_numpy(m, p)
@@ -114,10 +114,10 @@ def test_left_arm_is_the_mirror_image():
 
 
 def test_exported_mjcf_reloads_with_the_parameters(tmp_path, default_params):
-    from coexos_id.model import params as P
-    flat = P.to_flat(default_params)
+    from coexos_id.model import params
+    flat = params.to_flat(default_params)
     flat["arm.forearm_mass_kg"] = 1.5
-    p = P.from_flat(flat)
+    p = params.from_flat(flat)
     m = mujoco.MjModel.from_xml_string(model.export_mjcf(p, tmp_path / "fitted.xml"))
     assert m.body(names.FOREARM).mass == pytest.approx(1.5)
     # MJCF text keeps 6 significant digits

@@ -1,4 +1,4 @@
-"""Parameter sets: pytree behaviour, flat names and units, transforms, files and their errors."""
+"""Parameter sets: pytree behaviour, flat names and units, files and their errors."""
 
 import json
 
@@ -7,24 +7,24 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coexos_id.model import params as P
+from coexos_id.model import paramfile, params
 
 
 def test_flat_names_are_unique_and_carry_units(default_params):
-    names = P.flat_names(default_params)
+    names = params.flat_names(default_params)
     assert len(names) == len(set(names))
-    assert "sliders.P3.stiffness_n_per_m" in names and P.unit_of("sliders.P3.stiffness_n_per_m") == "N/m"
-    assert P.unit_of("drives.R2.viscous_nm_s_per_rad") == "N*m*s/rad"
-    assert P.unit_of("tissue.upper_arm.hysteresis_500um_n_per_m") == "N/m"
-    assert all(P.unit_of(n) for n in names)
+    assert "sliders.P3.stiffness_n_per_m" in names and params.unit_of("sliders.P3.stiffness_n_per_m") == "N/m"
+    assert params.unit_of("drives.R2.viscous_nm_s_per_rad") == "N*m*s/rad"
+    assert params.unit_of("tissue.upper_arm.hysteresis_500um_n_per_m") == "N/m"
+    assert all(params.unit_of(n) for n in names)
 
 
 def test_flat_roundtrip(default_params):
-    flat = P.to_flat(default_params)
+    flat = params.to_flat(default_params)
     flat["sliders.P3.stiffness_n_per_m"] = 321.0
-    p = P.from_flat(flat)
+    p = params.from_flat(flat)
     assert float(p.device.sliders.stiffness_n_per_m[2]) == 321.0
-    assert P.to_flat(p) == flat
+    assert params.to_flat(p) == flat
 
 
 def test_params_are_vmappable_pytrees(default_params):
@@ -34,25 +34,17 @@ def test_params_are_vmappable_pytrees(default_params):
     np.testing.assert_allclose(total, [s, 2 * s])
 
 
-def test_unconstrained_roundtrip_and_bounds(default_params):
-    u = P.to_unconstrained(default_params)
-    back = P.from_unconstrained(u)
-    for a, b in zip(jax.tree.leaves(default_params), jax.tree.leaves(back)):
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
-    wild = jax.tree.map(lambda x: x + 1e3, u)
-    P.check(P.from_unconstrained(wild))   # any unconstrained value maps inside the bounds
-
-
 def test_save_load_roundtrip(tmp_path, default_params):
-    f = P.save(default_params, tmp_path / "p.json")
-    p = P.load(f)
-    assert P.to_flat(p) == pytest.approx(P.to_flat(default_params))
+    f = paramfile.save(default_params, tmp_path / "p.json")
+    p = paramfile.load(f)
+    assert params.to_flat(p) == pytest.approx(params.to_flat(default_params))
     with pytest.raises(FileExistsError):
-        P.save(default_params, f)
+        paramfile.save(default_params, f)
 
 
 def _write(tmp_path, mutate):
-    doc = {"parameters": {n: {"value": v, "unit": P.unit_of(n)} for n, v in P.to_flat(P.default_params()).items()}}
+    flat = params.to_flat(params.default_params())
+    doc = {"parameters": {n: {"value": v, "unit": params.unit_of(n)} for n, v in flat.items()}}
     mutate(doc["parameters"])
     f = tmp_path / "bad.json"
     f.write_text(json.dumps(doc))
@@ -74,8 +66,8 @@ def _write(tmp_path, mutate):
 ])
 def test_bad_files_name_the_problem(tmp_path, mutate, message):
     f = _write(tmp_path, mutate)
-    with pytest.raises(P.ParameterError, match=message) as e:
-        P.load(f)
+    with pytest.raises(params.ParameterError, match=message) as e:
+        paramfile.load(f)
     assert str(f) in str(e.value)
 
 
@@ -83,28 +75,28 @@ def test_every_problem_is_reported_at_once(tmp_path):
     def mutate(d):
         d["sliders.P1.coulomb_n"]["value"] = -1.0
         d["sliders.P2.coulomb_n"]["unit"] = "kg"
-    with pytest.raises(P.ParameterError) as e:
-        P.load(_write(tmp_path, mutate))
+    with pytest.raises(params.ParameterError) as e:
+        paramfile.load(_write(tmp_path, mutate))
     assert "sliders.P2.coulomb_n: unit 'kg'" in str(e.value)
 
 
 def test_not_json_and_missing_file(tmp_path):
     bad = tmp_path / "x.json"
     bad.write_text("{not json")
-    with pytest.raises(P.ParameterError, match="not valid JSON"):
-        P.load(bad)
-    with pytest.raises(P.ParameterError, match="no such parameter file"):
-        P.load(tmp_path / "absent.json")
+    with pytest.raises(params.ParameterError, match="not valid JSON"):
+        paramfile.load(bad)
+    with pytest.raises(params.ParameterError, match="no such parameter file"):
+        paramfile.load(tmp_path / "absent.json")
 
 
 def test_nan_is_impossible(default_params):
-    flat = P.to_flat(default_params)
+    flat = params.to_flat(default_params)
     flat["tissue.forearm.elastic_n_per_m"] = float("nan")
-    with pytest.raises(P.ParameterError, match="tissue.forearm.elastic_n_per_m = nan is not a finite number"):
-        P.check(P.from_flat(flat))
+    with pytest.raises(params.ParameterError, match="tissue.forearm.elastic_n_per_m = nan is not a finite number"):
+        params.check(params.from_flat(flat))
 
 
 def test_identified_names_exclude_measured_quantities():
-    ident = P.identified_names()
+    ident = params.identified_names()
     assert "sliders.P3.stiffness_n_per_m" in ident and "shoulder.l0_m" in ident
     assert not any(n.startswith(("arm.", "geometry.")) or n.endswith("armature_kg_m2") for n in ident)

@@ -17,15 +17,15 @@ from test_fit import (
     _truth,
 )
 
-from coexos_id.identify import run as fitting
-from coexos_id.identify import shooting
-from coexos_id.physics.forces import default_sim_config
+from coexos_id.identify import problem, shooting
+from coexos_id.identify.config import FitConfig, FitError
+from coexos_id.identify.run import run_fit
 
 N_SEG = 3
 
 
 def _cfg(**kw):
-    return fitting.FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
+    return FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                              displacement_noise_m=NOISE_D, torque_noise_nm=NOISE_T, timestep_s=0.001,
                              substeps=10, jacobian="fd", **kw)
 
@@ -34,7 +34,7 @@ def _cfg(**kw):
 def slice_problem(fit_sim):
     raw = _trials(fit_sim, _truth(), ("III",), seed=11)[0]
     raw = dataclasses.replace(raw, columns={k: v[:100] for k, v in raw.columns.items()})
-    return raw, fitting.build_problem([raw], _cfg(), sim=fit_sim)
+    return raw, problem.build_problem([raw], _cfg(), sim=fit_sim)
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_segments_from_the_continuous_states_are_single_shooting(slice_problem, 
     """Started where one continuous rollout passes, the segments reproduce it: same residuals, no defects."""
     _, pb = slice_problem
     seg = shooting.Segmentation.of(fit_sim, int(pb.batch.q_ref.shape[1]), N_SEG)
-    residual, starts = shooting.make_segment_functions(fit_sim, pb.layout, default_sim_config(), seg)
+    residual, starts = shooting.make_segment_functions(fit_sim, pb.layout, pb.sim_config, seg)
     trial = jax.tree.map(lambda x: x[0], pb.batch)
     u = pb.u0[pb.layout.trial_columns(0)]
     Z = jax.jit(starts)(u, trial)
@@ -96,7 +96,7 @@ def test_multiple_shooting_gets_lower_than_single_shooting(slice_problem, fit_si
     raw, _ = slice_problem
     out = {}
     for n_seg in (1, N_SEG):
-        out[n_seg] = fitting.run_fit([raw], _cfg(max_iterations=6, shooting_segments=n_seg,
+        out[n_seg] = run_fit([raw], _cfg(max_iterations=6, shooting_segments=n_seg,
                                                  shooting_iterations=6), progress=False, sim=fit_sim)
     ss, ms = out[1], out[N_SEG]
     info = ms.uncertainty["multiple_shooting"]
@@ -111,9 +111,9 @@ def test_multiple_shooting_gets_lower_than_single_shooting(slice_problem, fit_si
 
 def test_bad_segment_counts_are_refused(slice_problem, fit_sim, tmp_path):
     raw, _ = slice_problem
-    with pytest.raises(fitting.FitError, match="fewer than 2 samples"):
-        fitting.run_fit([raw], _cfg(shooting_segments=80, max_iterations=1), progress=False, sim=fit_sim)
+    with pytest.raises(FitError, match="fewer than 2 samples"):
+        run_fit([raw], _cfg(shooting_segments=80, max_iterations=1), progress=False, sim=fit_sim)
     bad = tmp_path / "bad.toml"
     bad.write_text("[fit]\nshooting_segments = 0\n")
-    with pytest.raises(fitting.FitError, match="shooting_segments must be at least 1"):
-        fitting.FitConfig.load(bad)
+    with pytest.raises(FitError, match=r"bad.toml: \[fit\] shooting_segments: 0: must be >= 1"):
+        FitConfig.load(bad)

@@ -25,7 +25,10 @@ import zarr
 from scipy.stats import spearmanr
 
 from coexos_id.cli import main as cli
+from coexos_id.sweep import files
 from coexos_id.sweep import run as sweep
+from coexos_id.sweep.config import SweepConfigError, load_config
+from coexos_id.sweep.design import design
 from coexos_id.sweep.metrics import metric_names
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -40,9 +43,9 @@ KILLER = textwrap.dedent("""
     import os, signal, sys
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=True)
-    from coexos_id.sweep import run as sweep
-    cfg = sweep.load_config(sys.argv[1])
-    sweep.run_sweep(cfg, sys.argv[2], progress=False,
+    from coexos_id.sweep import config, run
+    cfg = config.load_config(sys.argv[1])
+    run.run_sweep(cfg, sys.argv[2], progress=False,
                     on_chunk=lambda k: os.kill(os.getpid(), signal.SIGKILL))
 """)
 
@@ -78,11 +81,11 @@ def sharded_proc(workdir):
 def run_and_kill(workdir, sharded_proc):
     """In-process run on one device, then the killed run started in the background (it loads the
     program just compiled from the persistent cache, while the four-device run is still going)."""
-    cfg = sweep.load_config(workdir / "tiny.toml")
+    cfg = load_config(workdir / "tiny.toml")
     log = io.StringIO()
     res = sweep.run_sweep(cfg, workdir / "one", stream=log)
     (workdir / "one.log").write_text(log.getvalue())
-    table, meta = sweep.read_results(workdir / "one")
+    table, meta = files.read_results(workdir / "one")
     killed = subprocess.Popen([sys.executable, "-c", KILLER, str(workdir / "tiny.toml"), str(workdir / "killed")],
                               env=_env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield (res, {c: table.column(c).to_numpy() for c in table.column_names}, meta), killed
@@ -107,9 +110,9 @@ def test_table_has_one_row_per_sample_with_units_and_physics(reference, workdir)
     res, cols, meta = reference
     assert res.computed_chunks == (0, 1, 2) and res.plan.chunk_size == 2
     np.testing.assert_array_equal(cols["sample"], np.arange(6))
-    cfg = sweep.load_config(workdir / "tiny.toml")
-    np.testing.assert_array_equal(cols["arm.upper_arm_mass_kg"], sweep.design(cfg)[:, 0])
-    assert list(cols) == sweep.columns_of(cfg)
+    cfg = load_config(workdir / "tiny.toml")
+    np.testing.assert_array_equal(cols["arm.upper_arm_mass_kg"], design(cfg)[:, 0])
+    assert list(cols) == files.columns_of(cfg)
     assert meta["units"]["I.force_upper_arm_peak_n"] == "N" and meta["units"]["sliders.P3.stiffness_n_per_m"] == "N/m"
     for lab in ("I", "III"):
         assert not cols[f"{lab}.diverged"].any()
@@ -142,7 +145,7 @@ def test_four_devices_give_the_one_device_results(reference, sharded_proc, workd
     assert sharded_proc.returncode == 0, out
     assert "4 device(s)" in out and "computed 2 chunk(s)" in out
     _, cols, _ = reference
-    table, meta = sweep.read_results(workdir / "four")
+    table, meta = files.read_results(workdir / "four")
     assert meta["chunk_size"] == 4
     for c, ref in cols.items():
         got = table.column(c).to_numpy()
@@ -160,36 +163,36 @@ def test_a_killed_sweep_resumes_without_recomputing(run_and_kill, workdir):
     out = workdir / "killed"
     log, _ = proc.communicate(timeout=600)
     assert proc.returncode == -signal.SIGKILL, log
-    parts = sorted(p.name for p in (out / sweep.PARTS).iterdir())
+    parts = sorted(p.name for p in (out / files.PARTS).iterdir())
     assert parts == ["chunk-000000.parquet"]                   # whole, and nothing else
-    assert not (out / sweep.RESULTS).exists()
-    first = pq.read_table(out / sweep.PARTS / parts[0])
+    assert not (out / files.RESULTS).exists()
+    first = pq.read_table(out / files.PARTS / parts[0])
     with pytest.raises(FileExistsError, match="--resume"):
-        sweep.run_sweep(sweep.load_config(workdir / "tiny.toml"), out, progress=False)
+        sweep.run_sweep(load_config(workdir / "tiny.toml"), out, progress=False)
 
     seen = []
-    res = sweep.run_sweep(sweep.load_config(workdir / "tiny.toml"), out, mode="resume", progress=False,
+    res = sweep.run_sweep(load_config(workdir / "tiny.toml"), out, mode="resume", progress=False,
                           on_chunk=seen.append)
     assert res.skipped_chunks == (0,) and res.computed_chunks == (1, 2) and seen == [1, 2]
-    table, _ = sweep.read_results(out)
+    table, _ = files.read_results(out)
     assert table.slice(0, 2).select(first.column_names).equals(first.replace_schema_metadata(None))
     for c, ref in ref_cols.items():
         np.testing.assert_array_equal(table.column(c).to_numpy(), ref, err_msg=c)     # identical
-    assert not (out / sweep.PARTS).exists()
+    assert not (out / files.PARTS).exists()
 
 
 def test_finished_sweep_resume_is_a_no_op_and_changed_config_is_refused(reference, workdir, tmp_path):
-    res = sweep.run_sweep(sweep.load_config(workdir / "tiny.toml"), workdir / "one", mode="resume")
+    res = sweep.run_sweep(load_config(workdir / "tiny.toml"), workdir / "one", mode="resume")
     assert res.computed_chunks == () and res.skipped_chunks == (0, 1, 2)
     changed = tmp_path / "changed.toml"
     changed.write_text(CONFIG.replace("[50.0, 500.0]", "[60.0, 500.0]"))
-    with pytest.raises(sweep.SweepConfigError, match="not the configuration this sweep was started with"):
-        sweep.run_sweep(sweep.load_config(changed), workdir / "one", mode="resume")
+    with pytest.raises(SweepConfigError, match="not the configuration this sweep was started with"):
+        sweep.run_sweep(load_config(changed), workdir / "one", mode="resume")
 
 
 def test_resume_refuses_changed_base_parameters(reference, tmp_path):
-    from coexos_id.model import params
-    base = params.save(params.default_params(), tmp_path / "base.json")
+    from coexos_id.model import paramfile, params
+    base = paramfile.save(params.default_params(), tmp_path / "base.json")
     cfg_file = tmp_path / "based.toml"
     cfg_file.write_text(CONFIG.replace('seed = 3', 'seed = 3\nbase_params = "base.json"'))
 
@@ -197,12 +200,12 @@ def test_resume_refuses_changed_base_parameters(reference, tmp_path):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        sweep.run_sweep(sweep.load_config(cfg_file), tmp_path / "s", progress=False, on_chunk=interrupt)
-    assert [p.name for p in (tmp_path / "s" / sweep.PARTS).iterdir()] == ["chunk-000000.parquet"]
-    p = params.from_flat({"sliders.P1.coulomb_n": 5.0}, params.load(base))
-    params.save(p, base, overwrite=True)
-    with pytest.raises(sweep.SweepConfigError, match="base parameters"):
-        sweep.run_sweep(sweep.load_config(cfg_file), tmp_path / "s", mode="resume", progress=False)
+        sweep.run_sweep(load_config(cfg_file), tmp_path / "s", progress=False, on_chunk=interrupt)
+    assert [p.name for p in (tmp_path / "s" / files.PARTS).iterdir()] == ["chunk-000000.parquet"]
+    p = params.from_flat({"sliders.P1.coulomb_n": 5.0}, paramfile.load(base))
+    paramfile.save(p, base, overwrite=True)
+    with pytest.raises(SweepConfigError, match="base parameters"):
+        sweep.run_sweep(load_config(cfg_file), tmp_path / "s", mode="resume", progress=False)
 
 
 def test_plot_sweep_writes_sensitivities(reference, workdir, capsys):

@@ -18,6 +18,7 @@ from coexos_id.cli import main as cli
 from coexos_id.model import names
 from coexos_id.physics.sim import Trajectory
 from coexos_id.sweep import config as sc
+from coexos_id.sweep import design, plan
 from coexos_id.sweep import metrics as sm
 from coexos_id.sweep import run as sweep
 
@@ -54,34 +55,34 @@ def error_of(text: str) -> str:
 def test_good_config_parses():
     cfg = parse(GOOD)
     assert cfg.names == ("sliders.P3.stiffness_n_per_m", "arm.upper_arm_mass_kg")
-    assert cfg.labels == ("I",) and sc.n_total(cfg) == 8 and cfg.run.x64
+    assert cfg.labels == ("I",) and design.n_total(cfg) == 8 and cfg.run.x64
 
 
 @pytest.mark.parametrize("old, new, key, words", [
     ('"sliders.P3.stiffness_n_per_m"', '"sliders.P9.stiffness_n_per_m"', 'parameters."sliders.P9.stiffness_n_per_m"',
      "unknown parameter"),
-    ("[50.0, 500.0]", "[100.0, 100.0]", ".range", "empty range"),
-    ("[50.0, 500.0]", "[500.0, 50.0]", ".range", "lo = 500 > hi = 50"),
-    ('unit = "N/m"', 'unit = "N/mm"', ".unit", "multiply by 1000"),
-    ('unit = "kg"', 'unit = "g"', 'parameters."arm.upper_arm_mass_kg".unit', "divide by 1000"),
-    (', unit = "N/m" }', ' }', ".unit", "missing"),
+    ("[50.0, 500.0]", "[100.0, 100.0]", '"] range:', "empty range"),
+    ("[50.0, 500.0]", "[500.0, 50.0]", '"] range:', "lo = 500 > hi = 50"),
+    ('unit = "N/m"', 'unit = "N/mm"', '"] unit:', "multiply by 1000"),
+    ('unit = "kg"', 'unit = "g"', '[parameters."arm.upper_arm_mass_kg"] unit', "divide by 1000"),
+    (', unit = "N/m" }', ' }', '"] unit:', "missing"),
     ("[50.0, 500.0]", "[50.0, 5e4]", "range[1]", "outside the physical range [0, 20000]"),
-    ("[1.0, 4.0]", "[0.1, 4.0]", 'parameters."arm.upper_arm_mass_kg".range[0]', "outside the physical range"),
-    ('range = [50.0, 500.0]', 'values = []', ".values", "empty list"),
+    ("[1.0, 4.0]", "[0.1, 4.0]", '[parameters."arm.upper_arm_mass_kg"] range[0]', "outside the physical range"),
+    ('range = [50.0, 500.0]', 'values = []', '"] values:', "empty list"),
     ('range = [50.0, 500.0]', 'values = [1.0], range = [1.0, 2.0]', 'parameters."sliders.P3.stiffness_n_per_m"',
      "exactly one of"),
-    ('name = "I"', 'name = "V"', "experiments[0].name", "unknown experiment"),
+    ('name = "I"', 'name = "V"', "[experiments[0]] name", "unknown experiment"),
     ('name = "I"', 'name = "I"\nreleased = true', "experiments[0]", "Experiment IV only"),
     ('name = "I"', 'name = "I"\nspeed_deg_s = 500.0', "experiments[0]", "speed_deg_s"),
-    ('name = "I"', 'name = "I"\nwobble = 1', "experiments[0].wobble", "unknown key"),
+    ('name = "I"', 'name = "I"\nwobble = 1', "[experiments[0]] unknown key(s) ['wobble']", "unknown key"),
     ('name = "I"', 'name = "I"\nseconds = 1.5', "experiments[0]", "metric window"),
-    ('design = "lhs"\nn_samples = 8', 'design = "sobol"\nn_samples = 12', "sweep.n_samples",
+    ('design = "lhs"\nn_samples = 8', 'design = "sobol"\nn_samples = 12', "[sweep] n_samples",
      "power of two; use 8 or 16"),
-    ('design = "lhs"', 'design = "grid"', "sweep.n_samples", "remove n_samples"),
-    ('design = "lhs"', 'design = "halton"', "sweep.design", "choose one of"),
-    ("x64 = true", "x64 = true\nchunk_size = 0", "run.chunk_size", "integer >= 1"),
-    ("x64 = true", "x64 = true\nmemory_fraction = 2.0", "run.memory_fraction", "fraction"),
-    ("seed = 3", "seed = 3\nsubsteps = 0", "sweep.substeps", "integer >= 1"),
+    ('design = "lhs"', 'design = "grid"', "[sweep] n_samples", "remove n_samples"),
+    ('design = "lhs"', 'design = "halton"', "[sweep] design", "choose one of"),
+    ("x64 = true", "x64 = true\nchunk_size = 0", "[run] chunk_size", "integer >= 1"),
+    ("x64 = true", "x64 = true\nmemory_fraction = 2.0", "[run] memory_fraction", "must be <= 0.95"),
+    ("seed = 3", "seed = 3\nsubsteps = 0", "[sweep] substeps", "must be >= 1"),
     ("[run]", "[runn]", "runn", "unknown key"),
 ])
 def test_bad_configs_name_the_key(old, new, key, words):
@@ -95,7 +96,7 @@ def test_grid_needs_steps_and_duplicate_labels_are_refused():
     text = GOOD.replace('design = "lhs"\nn_samples = 8', 'design = "grid"')
     assert "steps" in error_of(text)
     text = GOOD + '\n[[experiments]]\nname = "II"\nlabel = "I"\n'
-    assert "experiments[1].label" in error_of(text)
+    assert "[experiments[1]] label" in error_of(text)
 
 
 def test_toml_syntax_and_missing_file(tmp_path):
@@ -109,7 +110,7 @@ def test_example_configs_load():
     assert len(files) >= 3
     for f in files:
         cfg = sc.load_config(f)
-        assert sc.n_total(cfg) == len(sc.design(cfg)) > 0
+        assert design.n_total(cfg) == len(design.design(cfg)) > 0
 
 
 # ---------------------------------------------------------------------------
@@ -128,8 +129,8 @@ def test_chunk_too_large_for_memory_is_refused_before_compute(tmp_path):
     assert not (tmp_path / "out").exists()          # nothing written, nothing run
     # the largest chunk the message allows does fit
     allowed = int(msg.split("use at most ")[1].split()[0])
-    problem = sweep.build_problem(cfg)
-    pl = sweep.plan(problem, 8, jax.devices(), allowed)
+    inputs = plan.build_inputs(cfg)
+    pl = plan.plan_chunks(inputs, 8, jax.devices(), allowed)
     assert pl.per_device * pl.bytes_per_sample <= pl.usable_bytes_per_device
 
 
@@ -141,14 +142,14 @@ def test_one_sample_too_large_is_refused(tmp_path):
 
 def test_auto_chunks_fit_memory_and_balance_padding():
     cfg = small_problem_config("memory_limit_gb = 0.05\nmax_chunk_size = 100000")
-    problem = sweep.build_problem(cfg)
+    inputs = plan.build_inputs(cfg)
     devices = jax.devices() * 4        # planning only: four "devices" of this memory
-    pl = sweep.plan(problem, 1000, devices)
+    pl = plan.plan_chunks(inputs, 1000, devices)
     assert pl.per_device * pl.bytes_per_sample <= pl.usable_bytes_per_device
     assert pl.chunk_size % 4 == 0 and pl.n_chunks * pl.chunk_size - 1000 < pl.chunk_size
     # the full protocol needs more per sample than a trimmed one: the trajectory dominates
-    full = sweep.bytes_per_sample(problem)
-    short = sweep.bytes_per_sample(sweep.build_problem(parse(GOOD.replace(
+    full = plan.bytes_per_sample(inputs)
+    short = plan.bytes_per_sample(plan.build_inputs(parse(GOOD.replace(
         'name = "I"', 'name = "I"\nseconds = 5.0\nphi_start_deg = 5.0\nphi_peak_deg = 20.0\nsettle_s = 0.1'))))
     assert full > 2 * short
 
@@ -182,7 +183,7 @@ def grid_cfg():
 
 
 def test_grid_is_full_factorial_with_log_spacing():
-    x = sc.design(grid_cfg())
+    x = design.design(grid_cfg())
     assert x.shape == (12, 2)
     k = np.unique(x[:, 0])
     np.testing.assert_allclose(k, 50.0 * 10.0 ** (np.arange(4) / 3))      # geometric: 50 .. 500
@@ -191,12 +192,12 @@ def test_grid_is_full_factorial_with_log_spacing():
 
 def test_lhs_hits_every_stratum_once_and_is_reproducible():
     cfg = parse(GOOD.replace("n_samples = 8", "n_samples = 50"))
-    x = sc.design(cfg)
+    x = design.design(cfg)
     for j, (lo, hi) in enumerate([(50.0, 500.0), (1.0, 4.0)]):
         strata = np.floor((x[:, j] - lo) / (hi - lo) * 50).astype(int)
         assert sorted(strata) == list(range(50))
-    np.testing.assert_array_equal(x, sc.design(cfg))
-    other = sc.design(parse(GOOD.replace("n_samples = 8", "n_samples = 50").replace("seed = 3", "seed = 4")))
+    np.testing.assert_array_equal(x, design.design(cfg))
+    other = design.design(parse(GOOD.replace("n_samples = 8", "n_samples = 50").replace("seed = 3", "seed = 4")))
     assert not np.allclose(x, other)
 
 
@@ -205,7 +206,7 @@ def test_sobol_is_balanced_and_lists_are_crossed():
     text = text.replace('"arm.upper_arm_mass_kg" = { range = [1.0, 4.0], unit = "kg" }',
                         '"arm.upper_arm_mass_kg" = { range = [1.0, 4.0], unit = "kg" }\n'
                         '"geometry.d0_m" = { values = [0.02, 0.04], unit = "m" }')
-    x = sc.design(parse(text))
+    x = design.design(parse(text))
     assert x.shape == (128, 3)
     a, b = x[x[:, 2] == 0.02], x[x[:, 2] == 0.04]
     np.testing.assert_array_equal(a[:, :2], b[:, :2])       # each listed value gets the whole design

@@ -145,7 +145,7 @@ def quality_run(mode: str, feedforward: bool, released: bool, participant: str |
     from coexos_id.control.profile import load_profile
     from coexos_id.control.session import SessionConfig, run_session
     from coexos_id.experiments import protocol
-    from coexos_id.model import params
+    from coexos_id.model import paramfile, params
     spec = protocol.experiment("IV", released=released)
     prof = load_profile(real_bus=False)
     participant = participant or ("active" if mode == "transparent" else "relaxed")
@@ -158,7 +158,7 @@ def quality_run(mode: str, feedforward: bool, released: bool, participant: str |
     _, _, phase = protocol.reference(spec, prof.bus.period_s)
     duration = len(phase) * prof.bus.period_s + (prof.safety.soft_start_s + 1.0 if mode == "transparent" else 1.0)
     with tempfile.TemporaryDirectory() as tmp:
-        params_path = params.save(p, Path(tmp) / "params.json") if p12_scale != 1.0 else None
+        params_path = paramfile.save(p, Path(tmp) / "params.json") if p12_scale != 1.0 else None
         t = time.time()
         res = run_session(SessionConfig(params_path=params_path, mode=mode, profile_path=prof, sim=True, realtime=False,
                                         spec=spec, participant=participant, feedforward=feedforward,

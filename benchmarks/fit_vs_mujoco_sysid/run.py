@@ -14,11 +14,11 @@ column of each trial divided by its measured norm / sqrt(2)):
 * mujoco.sysid: ``optimize(..., optimizer="mujoco")`` -- box-constrained
   Gauss-Newton with finite-difference Jacobians from ``mujoco.rollout`` on all
   CPU cores; 95 % intervals from ``calculate_intervals``.
-* coexos-id: Levenberg-Marquardt (``coexos_id.identify.residuals.lm_step``) with exact
-  forward-mode Jacobians through MJX (the values written into the mjx.Model),
-  bounds through ``fit.to_physical``; 95 % intervals from ``fit.covariance`` /
-  ``fit.confidence_intervals``.  On a GPU the trials are vmapped; on a CPU a
-  loop over trials and Jacobian columns (as ``fit.make_batch_functions``).
+* coexos-id: the package's Levenberg-Marquardt loop (``coexos_id.identify.optimize.levenberg_marquardt``,
+  the one ``coexos-id fit`` runs) with exact forward-mode Jacobians through MJX (the values written
+  into the mjx.Model), bounds through ``residuals.to_physical``; 95 % intervals from
+  ``uncertainty.covariance`` / ``uncertainty.confidence_intervals``.  On a GPU the trials are vmapped;
+  on a CPU a loop over trials and Jacobian columns (as ``residuals.make_batch_functions``).
 
 Prints machine info, both tools' wall time, per-parameter relative error, the
 intervals, and the ratios; ``--json FILE`` writes the same as JSON.
@@ -41,7 +41,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent.parent))
 
-import problem as PB  # noqa: E402  (benchmarks/fit_vs_mujoco_sysid/problem.py)
+import problem as PB
 
 # ---------------------------------------------------------------------------
 # Machine
@@ -146,7 +146,8 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from coexos_id.identify import residuals as fit
+    from coexos_id.identify import optimize, residuals, uncertainty
+    from coexos_id.identify.config import FitConfig
 
     t_start = time.perf_counter()
     model = PB.bare_spec({p.name: p.initial for p in specs}).compile()
@@ -169,7 +170,7 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
 
     def residual(u, m, qpos0, ctrl, meas, w):
         """(T-1)*2 weighted residuals of one trial: simulated minus measured P3/P4 [m] * w."""
-        m = with_params(m, fit.to_physical(u, lo, hi))
+        m = with_params(m, residuals.to_physical(u, lo, hi))
         d0 = mjx.make_data(m).replace(qpos=qpos0)
 
         def step(d, c):
@@ -183,10 +184,10 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
     ctrl = jnp.asarray(np.stack([t.ctrl[:-1] for t in trials]), fdt)
     meas = jnp.asarray(np.stack([t.sensor for t in trials]), fdt)
     w = jnp.asarray(np.stack([PB.channel_weights(t) for t in trials]), fdt)
-    u0 = fit.to_unconstrained(np.array([p.initial for p in specs]), lo, hi)
+    u0 = residuals.to_unconstrained(np.array([p.initial for p in specs]), lo, hi)
     n = u0.size
     if mode == "auto":
-        mode = fit.resolve_jacobian_mode("auto")          # as coexos-id fit: fd on a CPU, vmap otherwise
+        mode = residuals.resolve_jacobian_mode("auto")          # as coexos-id fit: fd on a CPU, vmap otherwise
     ua = jnp.asarray(u0, fdt)
     if mode == "vmap":
         # One program each over all trials (and the n JVP columns): for accelerators.
@@ -239,7 +240,6 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
     elif mode == "fd":
         # Central differences from the compiled residual alone (as `jacobian = "fd"` of coexos-id fit):
         # vmapped over trials on an accelerator, a loop over trials on a CPU; 2n residual calls.
-        from coexos_id.identify.run import FitConfig
         h = FitConfig.fd_step
         on_cpu = jax.default_backend() == "cpu"
         if on_cpu:
@@ -266,7 +266,6 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
     elif mode == "fd-batch":
         # Central differences as ONE batched program: the 2n perturbed parameter sets x all trials are
         # lanes of a vmap (on a CPU MJX is dispatch-bound at batch 1: batching is ~25x the throughput).
-        from coexos_id.identify.run import FitConfig
         h = FitConfig.fd_step
         over_trials = jax.vmap(residual, in_axes=(None, None, 0, 0, 0, 0))
         res_c = jax.jit(over_trials).lower(ua, mx, qpos0, ctrl, meas, w).compile()
@@ -286,47 +285,32 @@ def run_coexos(trials, specs, max_iter: int, mode: str, cost_rtol: float = 1e-6)
     t_compiled = time.perf_counter()
     print(f"  coexos-id: compiled in {t_compiled - t_start:.1f} s ({mode})", flush=True)
 
-    # Levenberg-Marquardt on u (unconstrained), exact Jacobians.
-    u = u0.copy()
-    r, J = evaluate(u, True)
-    cost = 0.5 * float(r @ r)
-    lam, iters, n_res, n_jac, status = 1e-3, 0, 1, 1, "max_iter"
-    while iters < max_iter:
-        iters += 1
-        accepted = False
-        for _ in range(12):
-            du = fit.lm_step(J, r, lam)
-            r_new, _ = evaluate(u + du, False)
-            n_res += 1
-            c_new = 0.5 * float(r_new @ r_new)
-            if np.isfinite(c_new) and c_new < cost:
-                accepted = True
-                break
-            lam *= 4.0
-        if not accepted:
-            status = "no_improvement"
-            break
-        x_old = np.asarray(fit.to_physical(u, lo, hi))
-        u = u + du
-        x_new = np.asarray(fit.to_physical(u, lo, hi))
-        rel_drop = (cost - c_new) / max(cost, 1e-300)
-        cost = c_new
-        lam = max(lam / 3.0, 1e-9)
-        r, J = evaluate(u, True)
-        n_jac += 1
-        print(f"  coexos-id iter {iters:3d}  cost {cost:.6g}  lambda {lam:.2g}  "
+    # The package's Levenberg-Marquardt loop on u (unconstrained): lambda from 1e-3, x4 up to 12 times
+    # per iteration, /3 after a step, no step limit; stops when an accepted step lowers the cost by less
+    # than cost_rtol (or moves every unknown by less than 1e-8).
+    counts = {"residual": 0, "jacobian": 0}
+
+    def objective(u, with_jac):
+        counts["jacobian" if with_jac else "residual"] += 1
+        return (*evaluate(u, with_jac), None)
+
+    def on_step(st):
+        print(f"  coexos-id iter {st.iterations:3d}  cost {st.history[-1]:.6g}  lambda {st.lam:.2g}  "
               f"t {time.perf_counter() - t_compiled:.1f} s", flush=True)
-        if rel_drop < cost_rtol:
-            status = "cost_tol"
-            break
-        if np.linalg.norm(x_new - x_old) < 1e-8 * (1e-8 + np.linalg.norm(x_new)):
-            status = "x_tol"
-            break
+
+    r, J, _ = objective(u0, True)
+    st = optimize.levenberg_marquardt(objective, u0.copy(), r, J, None,
+                                      optimize.LMOptions(max_iter, lambda0=1e-3, tolerance=cost_rtol, tries=12),
+                                      on_step=on_step)
+    u, r, J, iters, cost = st.u, st.r, st.J, st.iterations, st.history[-1]
+    status = {"iterations": "max_iter", "no improvement": "no_improvement", "tolerance": "cost_tol",
+              "step": "x_tol"}[st.stop]
+    n_res, n_jac = 1 + counts["residual"], counts["jacobian"]
     t_opt = time.perf_counter()
-    cov, _ = fit.covariance(J, r, n)
-    ci_lo, ci_hi = fit.confidence_intervals(u, cov, lo, hi)
+    cov, _ = uncertainty.covariance(J, r, n)
+    ci_lo, ci_hi = uncertainty.confidence_intervals(u, cov, lo, hi)
     t_end = time.perf_counter()
-    return {"x": np.asarray(fit.to_physical(u, lo, hi)), "ci_lo": np.asarray(ci_lo), "ci_hi": np.asarray(ci_hi),
+    return {"x": np.asarray(residuals.to_physical(u, lo, hi)), "ci_lo": np.asarray(ci_lo), "ci_hi": np.asarray(ci_hi),
             "wall_s": t_end - t_start, "setup_compile_s": t_compiled - t_start, "optimize_s": t_opt - t_compiled,
             "iterations": iters, "residual_evals": n_res, "jacobian_evals": n_jac, "cost": cost,
             "termination": status, "jacobian_mode": mode}
@@ -474,8 +458,8 @@ def main(argv=None) -> int:
                "ratios": {"wall_time_sysid_over_coexos": sy["wall_s"] / co["wall_s"],
                           "optimize_time_sysid_over_coexos": sy["optimize_s"] / co["optimize_s"],
                           "max_error_coexos_over_sysid": co["max_rel_error"] / max(sy["max_rel_error"], 1e-300)}}
-        from coexos_id.model.params import write_json_atomic
-        write_json_atomic(args.json, to_jsonable(out))
+        from coexos_id import fileio
+        fileio.write_json_atomic(args.json, to_jsonable(out))
         print(f"wrote {args.json}")
     return 0
 

@@ -114,7 +114,8 @@ def main() -> None:
     import numpy as np
 
     from coexos_id.sweep import config as sweep_config
-    from coexos_id.sweep import run as sweep
+    from coexos_id.sweep import design, plan
+    from coexos_id.sweep.execute import make_executor
     from coexos_id.sweep.metrics import metric_names
 
     devices = jax.devices()
@@ -149,11 +150,11 @@ def main() -> None:
 
     def executor(n: int, devs):
         cfg = config(n)
-        problem = sweep.build_problem(cfg)
-        pl = sweep.plan(problem, n, devs, n)
+        inputs = plan.build_inputs(cfg)
+        pl = plan.plan_chunks(inputs, n, devs, n)
         t = time.perf_counter()
-        ex = sweep.make_executor(problem, pl, devs)
-        return cfg, problem, ex, time.perf_counter() - t
+        ex = make_executor(inputs, pl, devs)
+        return cfg, inputs, ex, time.perf_counter() - t
 
     results = {"machine": {"node": platform.node(), "cpus": os.cpu_count(), "jax": jax.__version__,
                            "platform": dev.platform, "device_kind": dev.device_kind, "n_devices": len(devices),
@@ -165,13 +166,13 @@ def main() -> None:
     steps_per_sample = None
     for b in ([] if args.skip_mjx else sorted(args.batches)):
         try:
-            cfg, problem, ex, t_compile = executor(b, devices)
-        except sweep.SweepConfigError as e:
+            cfg, inputs, ex, t_compile = executor(b, devices)
+        except sweep_config.SweepConfigError as e:
             print(f"batch {b}: does not fit: {e}")
             rows.append(dict(runner="MJX sweep", batch=b, steps_s=float("nan"), note="does not fit"))
             continue
-        steps_per_sample = problem.steps_per_sample
-        values = sweep.design(cfg)
+        steps_per_sample = inputs.steps_per_sample
+        values = design.design(cfg)
         padded = np.concatenate([values, np.repeat(values[-1:], ex.plan.padded_chunk - b, axis=0)])
         best, first = timed(lambda: ex.dispatch(padded), args.repeats)
         peak, peak_kind = peak_bytes()
@@ -239,7 +240,7 @@ def main() -> None:
         per = args.scaling_batch
         kmax = max(counts)
         total_max = per if args.strong else per * kmax
-        values_all = sweep.design(config(total_max))
+        values_all = design.design(config(total_max))
         mode = f"strong: {per} samples in all" if args.strong else f"weak: {per} samples per device"
         print(f"\nscaling over devices ({mode})")
         ref = None
@@ -249,15 +250,15 @@ def main() -> None:
         for k in counts:
             n = per if args.strong else per * k
             try:
-                cfg, problem, ex, _ = executor(n, devices[:k])
-            except sweep.SweepConfigError as e:
+                cfg, inputs, ex, _ = executor(n, devices[:k])
+            except sweep_config.SweepConfigError as e:
                 print(f"{k:7d} {n:8d}  does not fit: {e}")
                 continue
             vals = values_all[:n]
             padded = np.concatenate([vals, np.repeat(vals[-1:], ex.plan.padded_chunk - n, axis=0)])
             best, _ = timed(lambda: ex.dispatch(padded), args.repeats)
             out = np.asarray(jax.device_get(ex.dispatch(padded)[0]))[:n]
-            rate = n * problem.steps_per_sample / best
+            rate = n * inputs.steps_per_sample / best
             if k == 1:
                 # The one-device reference for every sample any count will run: chunks of the same program.
                 chunks = [out] + [np.asarray(jax.device_get(ex.dispatch(values_all[s:s + n])[0]))

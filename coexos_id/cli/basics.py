@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from coexos_id.cli.trial_options import add_trial_arguments, trial_from_args
+
 
 def _range(text: str) -> np.ndarray:
     from coexos_id.cli.errors import UserError
@@ -24,7 +26,6 @@ def _range(text: str) -> np.ndarray:
 
 
 def register(sub) -> None:
-    from coexos_id.experiments import protocol
     from coexos_id.model import kinematics as k
 
     p = sub.add_parser("kinematics", help="paper Eqs. 5-8: GH centre and passive displacements as CSV")
@@ -47,13 +48,7 @@ def register(sub) -> None:
     p.set_defaults(run=run_params)
 
     p = sub.add_parser("simulate", help="simulate one trial of the paper's protocol and write it")
-    p.add_argument("--experiment", choices=protocol.EXPERIMENTS, default="I")
-    p.add_argument("--plane", type=float, default=None, metavar="DEG", help="elevation plane (default 90)")
-    p.add_argument("--elbow", type=float, default=None, metavar="DEG", help="elbow angle alpha (180 = extended)")
-    p.add_argument("--released", action="store_true", help="Experiment IV with the passive joints released")
-    p.add_argument("--speed", type=float, default=15.0, metavar="DEG_S", help="mean elevation speed (15)")
-    p.add_argument("--params", type=Path, default=None, metavar="FILE.json", help="parameter file (defaults)")
-    p.add_argument("--side", choices=("right", "left"), default="right")
+    add_trial_arguments(p)
     p.add_argument("--x64", action="store_true", help="simulate in float64")
     p.add_argument("--out", type=Path, required=True, metavar="TRIAL.parquet")
     p.add_argument("--overwrite", action="store_true")
@@ -79,16 +74,16 @@ def run_kinematics(args) -> int:
 
 
 def run_params(args) -> int:
-    from coexos_id.model import params
+    from coexos_id.model import paramfile, params
     if args.list:
         for n in params.flat_names():
             print(f"{n}\t{params.unit_of(n)}")
         return 0
     if args.check:
-        params.load(args.check)
+        paramfile.load(args.check)
         print(f"{args.check}: ok ({len(params.flat_names())} parameters)")
         return 0
-    params.save(params.default_params(), args.defaults, overwrite=args.overwrite)
+    paramfile.save(params.default_params(), args.defaults, overwrite=args.overwrite)
     print(f"wrote {args.defaults}")
     return 0
 
@@ -98,19 +93,10 @@ def run_simulate(args) -> int:
     jaxsetup.configure(x64=args.x64)
     from coexos_id.cli.errors import UserError
     from coexos_id.data import trialio
-    from coexos_id.experiments import protocol
     from coexos_id.experiments import simulate as experiments
-    from coexos_id.model import params
     if args.out.exists() and not args.overwrite:
         raise UserError(f"{args.out} exists; pass --overwrite to replace it")
-    if args.released and args.experiment != "IV":
-        raise UserError("--released applies to Experiment IV only")
-    p = params.load(args.params) if args.params else params.default_params()
-    try:
-        spec = protocol.experiment(args.experiment, args.plane, args.elbow,
-                                   released=True if args.released else None, speed_deg_s=args.speed)
-    except ValueError as e:
-        raise UserError(str(e)) from None
+    spec, p = trial_from_args(args)
     print(f"simulating Experiment {spec.experiment}: plane {spec.plane_deg:g} deg, elbow {spec.elbow_deg:g} deg, "
           f"locked {list(spec.locked) or 'none'}, strapped {list(spec.strapped)} ...", file=sys.stderr)
     sim, traj, phase = experiments.simulate(spec, p, side=args.side)

@@ -53,7 +53,7 @@ def _sim_args(g) -> None:
 
 def _faults(texts):
     from coexos_id.cli.errors import UserError
-    from coexos_id.control.simdevice import FaultSpec
+    from coexos_id.control.sim.faults import FaultSpec
     try:
         return tuple(FaultSpec.parse(t) for t in texts)
     except ValueError as e:
@@ -208,6 +208,7 @@ def run_sim_device(args) -> int:
     from coexos_id.cli.errors import UserError
     from coexos_id.control.profile import ProfileError, load_profile
     from coexos_id.control.session import serve_sim_device
+    from coexos_id.model import paramfile
     from coexos_id.model import params as params_lib
     if args.port != 0 and not 1024 <= args.port <= 65535:
         raise UserError("--port must be 0 or 1024-65535")
@@ -219,7 +220,7 @@ def run_sim_device(args) -> int:
             profile = profile.with_sync_hz(args.sync_hz)
     except ProfileError as e:
         raise UserError(str(e)) from None
-    p = params_lib.load(args.params) if args.params else params_lib.default_params()
+    p = paramfile.load(args.params) if args.params else params_lib.default_params()
     spec = _spec(args)
     participant = args.participant or "relaxed"
     try:

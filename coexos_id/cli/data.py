@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def register(sub) -> None:
-    from coexos_id.data import cohort, datasets
+    from coexos_id.data import cohort, schema
     from coexos_id.experiments import protocol
 
     p = sub.add_parser("validate", help="check a dataset (manifest + trial files); lists every problem")
@@ -34,8 +34,8 @@ def register(sub) -> None:
     p.add_argument("--align", action="store_true", help="shift streams whose delay was reliably estimated "
                    "(from a sync column) onto the encoders' clock")
     g = p.add_argument_group("a new participant (only if the manifest does not have it)")
-    g.add_argument("--side", choices=datasets.SIDES)
-    g.add_argument("--sex", choices=datasets.SEXES)
+    g.add_argument("--side", choices=schema.SIDES)
+    g.add_argument("--sex", choices=schema.SEXES)
     g.add_argument("--height", type=float, metavar="M", help="stature [m]")
     g.add_argument("--weight", type=float, metavar="KG", help="body mass [kg]")
     g.add_argument("--l0", type=float, metavar="M", help="|SG| at phi = 0 [m] (paper: 0.18)")
@@ -71,7 +71,7 @@ def register(sub) -> None:
 
 
 def run_validate(args) -> int:
-    from coexos_id.data import datasets
+    from coexos_id.data import datasets, manifest
     problems = datasets.validate(args.dataset)
     for prob in problems:
         print(prob)
@@ -79,7 +79,7 @@ def run_validate(args) -> int:
         files = {p.file for p in problems}
         print(f"{args.dataset}: {len(problems)} problem(s) in {len(files)} file(s)", file=sys.stderr)
         return 1
-    m, _ = datasets.read_manifest(args.dataset)
+    m, _ = manifest.read_manifest(args.dataset)
     print(f"{args.dataset}: ok ({len(m.participants)} participant(s), {len(m.trials)} trial(s))")
     return 0
 
@@ -92,8 +92,7 @@ def _names(text: str | None):
 
 def run_import_csv(args) -> int:
     from coexos_id.cli.errors import UserError
-    from coexos_id.data import csv_import as datasets_csv
-    from coexos_id.data import datasets
+    from coexos_id.data import csv_import, manifest, schema
     from coexos_id.experiments import protocol
     kw = {}
     if args.locked is not None:
@@ -112,15 +111,15 @@ def run_import_csv(args) -> int:
     if any(v is not None for v in given):
         if any(v is None for v in given):
             raise UserError("a new participant needs all of --side, --sex, --height, --weight and --l0")
-        new = datasets.ParticipantInfo(args.participant, args.side, args.sex, args.height, args.weight, args.l0)
-        _, probs = datasets.parse_participant(
+        new = schema.ParticipantInfo(args.participant, args.side, args.sex, args.height, args.weight, args.l0)
+        _, probs = manifest.parse_participant(
             {"id": new.id, "side": new.side, "sex": new.sex, "height_m": new.height_m,
              "weight_kg": new.weight_kg, "l0_m": new.l0_m}, "participant", "command line")
         if probs:
             raise UserError("; ".join(str(p) for p in probs))
-    req = datasets_csv.ImportRequest(args.dataset, args.trial_id, args.participant, spec, new,
+    req = csv_import.ImportRequest(args.dataset, args.trial_id, args.participant, spec, new,
                                      args.sample_rate, args.align, args.overwrite)
-    info, imp = datasets_csv.import_csv(args.csv, args.mapping, req)
+    info, imp = csv_import.import_csv(args.csv, args.mapping, req)
     print(f"imported {args.csv} -> {args.dataset / info.file}: {imp.columns['time_s'].size} samples at "
           f"{imp.sample_rate_hz:g} Hz")
     for s, e in imp.estimates.items():
@@ -136,7 +135,7 @@ def run_simulate_cohort(args) -> int:
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=True)
     from coexos_id.cli.errors import UserError
-    from coexos_id.data import cohort
+    from coexos_id.data import cohort, population
     from coexos_id.experiments import sensors
     if args.out.exists() and not args.out.is_dir():
         raise UserError(f"{args.out} is a file; --out names a directory")
@@ -145,7 +144,8 @@ def run_simulate_cohort(args) -> int:
             participants=args.participants, seed=args.seed, sample_rate_hz=args.sample_rate,
             protocol=cohort.PROTOCOLS[args.protocol], speed_deg_s=args.speed, female_fraction=args.female_fraction,
             sensors=sensors.SensorModel.ideal() if args.ideal_sensors else sensors.SensorModel(),
-            measurement=cohort.MeasurementError.exact() if args.exact_measurements else cohort.MeasurementError(),
+            measurement=(population.MeasurementError.exact() if args.exact_measurements
+                         else population.MeasurementError()),
             name=args.name)
         for plan in cfg.protocol:
             cfg.spec(plan)
@@ -163,11 +163,11 @@ def run_simulate_cohort(args) -> int:
 
 def run_plot(args) -> int:
     from coexos_id.cli.errors import UserError
-    from coexos_id.data import datasets, plotting, trialio
+    from coexos_id.data import plotting, trialio, validate
     cols, meta = trialio.read_trial(args.trial)
     missing = [c for c in trialio.REQUIRED if c not in cols]
     if missing:
-        hints = [f"{c}: {datasets.column_unit_hint(c)}" for c in cols if datasets.column_unit_hint(c)]
+        hints = [f"{c}: {validate.column_unit_hint(c)}" for c in cols if validate.column_unit_hint(c)]
         raise UserError(f"{args.trial}: missing column(s) {missing}" + (f" ({'; '.join(hints)})" if hints else ""))
     out = args.out or Path(args.trial.name).with_suffix(".png")
     plotting.plot_trial(cols, meta, out, title=meta.get("trial", args.trial.stem), overwrite=args.overwrite)

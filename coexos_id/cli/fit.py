@@ -27,18 +27,22 @@ def run_fit(args) -> int:
 
     from coexos_id import jaxsetup
     from coexos_id.cli.errors import UserError
-    from coexos_id.identify.run import FitConfig, FitError
-    cfg = FitConfig.load(args.config) if args.config else FitConfig()
+    from coexos_id.identify.config import FitConfig, FitError
+    try:
+        cfg = FitConfig.load(args.config) if args.config else FitConfig()
+    except FitError as e:
+        raise UserError(str(e)) from None
     if args.max_iterations is not None:
         cfg = dataclasses.replace(cfg, max_iterations=args.max_iterations)
     jaxsetup.configure(x64=cfg.x64)
     from coexos_id.data import datasets
-    from coexos_id.identify import run as fitting
+    from coexos_id.identify import problem, results
+    from coexos_id.identify.run import run_fit
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     if (args.out / "params.json").exists() and not (args.overwrite or args.resume):
         raise UserError(f"{args.out / 'params.json'} exists; pass --overwrite (or --resume) or choose another --out")
     ds = datasets.load(args.dataset)
-    trials = fitting.raw_trials_from_dataset(ds)
+    trials = problem.raw_trials_from_dataset(ds)
     if args.participant:
         known = {t.participant for t in trials}
         missing = sorted(set(args.participant) - known)
@@ -48,12 +52,12 @@ def run_fit(args) -> int:
     prior, prior_std = None, None
     try:
         if args.prior:
-            prior, prior_std = fitting.load_prior(args.prior)
-        result = fitting.run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=prior is not None,
-                                 checkpoint=args.out / "checkpoint.json", resume=args.resume)
+            prior, prior_std = results.load_prior(args.prior)
+        result = run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=prior is not None,
+                         checkpoint=args.out / "checkpoint.json", resume=args.resume)
     except FitError as e:
         raise UserError(str(e)) from None
-    paths = fitting.write_results(result, cfg, args.out, overwrite=True)
+    paths = results.write_results(result, cfg, args.out, overwrite=True)
     print(f"fit: {len(trials)} trial(s), {result.layout.size} parameters, {result.iterations} iteration(s), "
           f"{'converged' if result.converged else 'iteration limit reached'} in {result.wall_time_s:.0f} s")
     print("residual RMS: " + ", ".join(f"{k} {v:.3g}" for k, v in result.residual_rms.items()))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from coexos_id.cli import basics, control, data, fit, sweep
+from coexos_id.cli import basics, control, data, fit, sweep, view
 from coexos_id.cli.errors import UserError
 
 VERB_GROUPS = (
@@ -19,6 +19,7 @@ VERB_GROUPS = (
     fit,        # fit
     sweep,      # sweep, plot-sweep
     control,    # control, sim-device
+    view,       # view (MuJoCo's viewer on the native engine)
 )
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import sys
-import tomllib
 from pathlib import Path
 
 
@@ -41,9 +40,10 @@ def register(sub) -> None:
 
 def _peek_x64(path: Path) -> bool:
     """``run.x64`` of a config, read before JAX starts (errors are reported by the full check)."""
+    from coexos_id import fileio
     try:
-        v = tomllib.loads(path.read_text()).get("run", {}).get("x64", False)
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError, AttributeError):
+        v = fileio.read_toml(path, "sweep file").get("run", {}).get("x64", False)
+    except (OSError, ValueError, AttributeError):
         return False
     return v is True
 
@@ -59,30 +59,31 @@ def run_sweep_cmd(args) -> int:
     jaxsetup.configure(x64=_peek_x64(args.config))
     import jax
 
+    from coexos_id.sweep import config, design, plan
     from coexos_id.sweep import run as sweep
     try:
-        cfg = sweep.load_config(args.config)
+        cfg = config.load_config(args.config)
         devices = jax.devices()
         if args.devices is not None:
             if not 1 <= args.devices <= len(devices):
                 raise UserError(f"--devices {args.devices}: {len(devices)} device(s) available")
             devices = devices[: args.devices]
         if args.check:
-            problem = sweep.build_problem(cfg)
-            n = sweep.n_total(cfg)
-            pl = sweep.plan(problem, n, devices, args.chunk_size,
-                            key="--chunk-size" if args.chunk_size is not None else "run.chunk_size")
+            inputs = plan.build_inputs(cfg)
+            n = design.n_total(cfg)
+            pl = plan.plan_chunks(inputs, n, devices, args.chunk_size,
+                                  key="--chunk-size" if args.chunk_size is not None else "run.chunk_size")
             print(f"{cfg.source}: ok. {n} samples x {len(cfg.experiments)} experiment(s), "
-                  f"{problem.steps_per_sample} simulation steps per sample")
+                  f"{inputs.steps_per_sample} simulation steps per sample")
             print(f"plan: {pl.n_chunks} chunk(s) of {pl.chunk_size} samples on {pl.n_devices} device(s) "
                   f"({pl.per_device} per device); about {pl.bytes_per_sample / 2**20:.3g} MiB per sample, "
                   f"{pl.usable_bytes_per_device / 2**30:.3g} GiB usable per device ({pl.memory_source})")
             return 0
         mode = "resume" if args.resume else "overwrite" if args.overwrite else "new"
-        print(f"sweep {cfg.name!r}: {sweep.n_total(cfg)} samples, {len(cfg.experiments)} experiment(s), "
+        print(f"sweep {cfg.name!r}: {design.n_total(cfg)} samples, {len(cfg.experiments)} experiment(s), "
               f"{len(devices)} device(s) ({devices[0].platform}); compiling ...", file=sys.stderr, flush=True)
         res = sweep.run_sweep(cfg, args.out, mode=mode, devices=devices, chunk_size=args.chunk_size)
-    except sweep.SweepConfigError as e:
+    except config.SweepConfigError as e:
         raise UserError(str(e)) from None
     if jax.process_index() == 0:
         n = res.plan.n_samples
@@ -94,21 +95,21 @@ def run_sweep_cmd(args) -> int:
 
 def run_plot_cmd(args) -> int:
     from coexos_id.cli.errors import UserError
-    from coexos_id.sweep import plots as sweep_plot
-    from coexos_id.sweep import run as sweep
+    from coexos_id.sweep import files, plots
+    from coexos_id.sweep.config import SweepConfigError
     if args.bins < 1:
         raise UserError("--bins must be >= 1")
     try:
-        table, meta = sweep.read_results(args.dir)
-    except sweep.SweepConfigError as e:
+        table, meta = files.read_results(args.dir)
+    except SweepConfigError as e:
         raise UserError(str(e)) from None
     base = args.dir if args.dir.is_dir() else args.dir.parent
     out = args.out or base / "plots"
     try:
-        files = sweep_plot.plot_all(table, meta, out, metrics=args.metrics, params=args.params, bins=args.bins,
-                                    overwrite=args.overwrite)
+        written = plots.plot_all(table, meta, out, metrics=args.metrics, params=args.params, bins=args.bins,
+                                overwrite=args.overwrite)
     except (KeyError, ValueError) as e:
         raise UserError(str(e).strip("'\"")) from None
-    for f in files:
+    for f in written:
         print(f"wrote {f}")
     return 0

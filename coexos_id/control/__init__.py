@@ -1,15 +1,20 @@
 """Control of the real joints over CANopen CiA 402, with a safety layer and a simulated device.
 
-Layers (each importable on its own; only ``simdevice`` and ``session`` pull in JAX, for the plant)::
+Layers (each importable on its own and none imports JAX; building the C-MuJoCo plant
+(``sim.plant.Plant``) or an ``IdentifiedModel`` from a ``Params`` does, and ``session`` does for those)::
 
     profile       device profile (TOML): bus, drives, safety limits, mode gains -- strictly checked
     cia402        object indices, PDO mapping, state machine helpers, unit conversions
+    identified    the identified model as NumPy numbers and MJCF text (what the controller is built from)
+    equilibrium   the relaxed arm's quasi-static equilibrium: the state the controller does not measure
     compensation  feed-forward torques from the identified model (Pinocchio + NumPy)
     modes         passive / transparent / assist-as-needed / resistance control laws
     safety        limits, slew rate, soft start, watchdogs, fault latching, e-stop input
-    bus           CANopen master (canopen library on python-can), bus log (BLF)
+    buslog        the BLF bus log and the bus wrapper that feeds it
+    bus           CANopen master (canopen library on python-can)
+    runlog        the control log's columns and rows, its writer thread, the session's result
     loop          the control loop (no JAX, no file I/O)
-    simdevice     emulated drives + C-MuJoCo plant + fault injection; socketcand hub for other processes
+    sim/          the simulated device: fault injection, plants, emulated drives, the device, socketcand hub
     canlog        CAN logs (BLF/ASC/candump) -> trial files
     session       one controlled session end to end (files before and after the loop)
 """

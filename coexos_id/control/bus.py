@@ -11,24 +11,22 @@ Threads: python-can's Notifier thread runs every receive callback; each one is g
 Notifier callback would stop delivery for good) and only stores numbers and flags.  The control
 loop thread calls :meth:`Master.sync`, :meth:`Master.wait_feedback`, :meth:`Master.snapshot` and
 :meth:`Master.command`; none of them does file I/O.  Frames sent and received are handed to
-:class:`BusLog` through a queue; its writer thread writes the BLF file, finalised by ``close``.
+:class:`buslog.BusLog` through a queue; its writer thread writes the BLF file, finalised by ``close``.
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import logging
-import queue
 import threading
 import time
-from pathlib import Path
 
 import can
 import canopen
 import numpy as np
 
 from coexos_id.control import cia402
+from coexos_id.control.buslog import BusLog, LoggingBus
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.safety import EStopInput, Fault, HeartbeatWatchdog
 from coexos_id.model import names
@@ -41,90 +39,6 @@ CAN_ERR_CRTL = 0x04
 
 class MasterError(RuntimeError):
     """The bus or a node is not usable; the message names the node and what to check."""
-
-
-# ---------------------------------------------------------------------------
-# Bus log: queue -> writer thread -> BLF
-
-class BusLog(can.Listener):
-    """BLF log of every frame sent and received, written by its own thread.
-
-    ``on_message_received`` (Notifier thread) and ``sent`` (any thread) only enqueue; ``close``
-    drains the queue and stops the writer, which finalises the BLF file (it is only valid after).
-    """
-
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._writer = can.BLFWriter(str(self.path))
-        self.count = 0
-        self.dropped = 0
-        self.errors: list[str] = []
-        self._thread = threading.Thread(target=self._run, name="blf-writer", daemon=True)
-        self._thread.start()
-
-    def on_message_received(self, msg: can.Message) -> None:
-        try:
-            self._queue.put(msg)
-        except Exception as e:                     # never raise in the Notifier thread
-            self.errors.append(repr(e))
-
-    def sent(self, msg: can.Message) -> None:
-        self._queue.put(msg)
-
-    def on_error(self, exc: Exception) -> None:    # keeps the Notifier running; reported by the master
-        pass
-
-    def _run(self) -> None:
-        while True:
-            msg = self._queue.get()
-            if msg is None:
-                break
-            try:
-                msg.channel = None       # one bus: BLF channel 1 (a virtual bus's name is no channel number)
-                self._writer.on_message_received(msg)
-                self.count += 1
-            except Exception as e:
-                self.dropped += 1
-                if len(self.errors) < 20:
-                    self.errors.append(repr(e))
-
-    def close(self) -> None:
-        self._queue.put(None)
-        self._thread.join(timeout=30)
-        self._writer.stop()
-
-
-class LoggingBus(can.BusABC):
-    """A python-can bus that hands every frame it sends to a callback (the bus log), stamped with
-    the send time.  Send errors propagate to the caller (they are faults, never swallowed)."""
-
-    def __init__(self, inner: can.BusABC, on_sent=None):
-        self.inner = inner
-        self.on_sent = on_sent
-        self.channel_info = f"logged {getattr(inner, 'channel_info', inner)}"
-        super().__init__(channel=getattr(inner, "channel", None))
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.inner.send(msg, timeout)
-        if self.on_sent is not None:
-            out = copy.copy(msg)
-            out.timestamp = time.time()
-            out.is_rx = False
-            out.channel = None
-            self.on_sent(out)
-
-    def _recv_internal(self, timeout):
-        return self.inner.recv(timeout), True
-
-    @property
-    def state(self):
-        return self.inner.state
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        self.inner.shutdown()
 
 
 # ---------------------------------------------------------------------------

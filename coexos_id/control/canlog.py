@@ -83,31 +83,62 @@ def _stat(x) -> dict:
             "p95_s": float(np.percentile(x, 95)), "max_s": float(x.max()), "frames": int(len(x))}
 
 
+@dataclasses.dataclass(frozen=True)
+class _CobIds:
+    """The COB-IDs of one profile's session: PDOs by drive index, EMCY by joint, everything known."""
+    tpdo1: dict
+    tpdo2: dict
+    rpdo1: dict
+    draw_wire: int | None
+    emcy: dict
+    known: frozenset
+
+    @staticmethod
+    def of(profile: DeviceProfile) -> "_CobIds":
+        joints = profile.joints
+        tp1 = {0x180 + j.node_id: i for i, j in enumerate(joints)}
+        tp2 = {0x280 + j.node_id: i for i, j in enumerate(joints)}
+        rp1 = {0x200 + j.node_id: i for i, j in enumerate(joints)}
+        dw_cob = 0x180 + profile.draw_wire.node_id if profile.draw_wire is not None else None
+        known = ({cia402.SYNC_COB_ID, cia402.NMT_COB_ID} | set(tp1) | set(tp2) | set(rp1)
+                 | {0x700 + j.node_id for j in joints} | {0x80 + j.node_id for j in joints}
+                 | {0x580 + j.node_id for j in joints} | {0x600 + j.node_id for j in joints}
+                 | {0x700 + profile.bus.master_node_id})
+        if profile.draw_wire is not None:
+            n = profile.draw_wire.node_id
+            known |= {dw_cob, 0x700 + n, 0x80 + n, 0x580 + n, 0x600 + n}
+        if profile.estop is not None:
+            known.add(profile.estop.cob_id)
+        return _CobIds(tp1, tp2, rp1, dw_cob, {0x80 + j.node_id: j.name for j in joints}, frozenset(known))
+
+    def pdo(self, cid: int, data: bytes):
+        """``(kind, drive index, values)`` of a PDO frame ("tpdo1", "tpdo2", "rpdo1", "dw"), or None."""
+        try:
+            if cid in self.tpdo1 and len(data) >= cia402.TPDO1.size:
+                return "tpdo1", self.tpdo1[cid], cia402.TPDO1.unpack_from(data)
+            if cid in self.tpdo2 and len(data) >= cia402.TPDO2.size:
+                return "tpdo2", self.tpdo2[cid], cia402.TPDO2.unpack_from(data)
+            if cid in self.rpdo1 and len(data) >= cia402.RPDO1.size:
+                return "rpdo1", self.rpdo1[cid], cia402.RPDO1.unpack_from(data)
+            if cid == self.draw_wire and len(data) >= cia402.DRAW_WIRE.size:
+                return "dw", -1, cia402.DRAW_WIRE.unpack_from(data)
+        except Exception:
+            return None
+        return None
+
+
 def decode(messages, profile: DeviceProfile, *, source: str = "log") -> dict:
     """Per-SYNC arrays of the drives' raw feedback and the reception offsets of every stream."""
     joints = profile.joints
-    tp1 = {0x180 + j.node_id: i for i, j in enumerate(joints)}
-    tp2 = {0x280 + j.node_id: i for i, j in enumerate(joints)}
-    rp1 = {0x200 + j.node_id: i for i, j in enumerate(joints)}
-    dw_cob = 0x180 + profile.draw_wire.node_id if profile.draw_wire is not None else None
-    known = ({cia402.SYNC_COB_ID, cia402.NMT_COB_ID} | set(tp1) | set(tp2) | set(rp1)
-             | {0x700 + j.node_id for j in joints} | {0x80 + j.node_id for j in joints}
-             | {0x580 + j.node_id for j in joints} | {0x600 + j.node_id for j in joints}
-             | {0x700 + profile.bus.master_node_id})
-    if profile.draw_wire is not None:
-        n = profile.draw_wire.node_id
-        known |= {dw_cob, 0x700 + n, 0x80 + n, 0x580 + n, 0x600 + n}
-    if profile.estop is not None:
-        known.add(profile.estop.cob_id)
+    ids = _CobIds.of(profile)
     t_sync: list[float] = []
     rows: list[dict] = []
     lat = {f"{j.name}.tpdo1": [] for j in joints} | {f"{j.name}.tpdo2": [] for j in joints}
     lat |= {f"{j.name}.rpdo1": [] for j in joints}
-    if dw_cob is not None:
+    if ids.draw_wire is not None:
         lat["draw_wire.tpdo1"] = []
     emcy, errors, unknown, duplicates = [], 0, 0, 0
     cur = None
-    emcy_ids = {0x80 + j.node_id: j.name for j in joints}
     for m in messages:
         if m.is_error_frame:
             errors += 1
@@ -120,47 +151,36 @@ def decode(messages, profile: DeviceProfile, *, source: str = "log") -> dict:
             cur = {}
             rows.append(cur)
             continue
-        if cid not in known:
+        if cid not in ids.known:
             unknown += 1
             continue
-        if cid in emcy_ids and len(data) >= 3:
+        if cid in ids.emcy and len(data) >= 3:
             code = int.from_bytes(data[:2], "little")
             if code & 0xFF00:
-                emcy.append({"t_s": t, "joint": emcy_ids[cid], "code": f"0x{code:04X}"})
+                emcy.append({"t_s": t, "joint": ids.emcy[cid], "code": f"0x{code:04X}"})
             continue
-        if cur is None:
+        pdo = ids.pdo(cid, data) if cur is not None else None
+        if pdo is None:
             continue
-        ts = t_sync[-1]
-        key = None
-        try:
-            if cid in tp1 and len(data) >= cia402.TPDO1.size:
-                key, i = "tpdo1", tp1[cid]
-                val = cia402.TPDO1.unpack_from(data)
-            elif cid in tp2 and len(data) >= cia402.TPDO2.size:
-                key, i = "tpdo2", tp2[cid]
-                val = cia402.TPDO2.unpack_from(data)
-            elif cid in rp1 and len(data) >= cia402.RPDO1.size:
-                key, i = "rpdo1", rp1[cid]
-                val = cia402.RPDO1.unpack_from(data)
-            elif cid == dw_cob and len(data) >= cia402.DRAW_WIRE.size:
-                key, i = "dw", -1
-                val = cia402.DRAW_WIRE.unpack_from(data)
-        except Exception:
-            key = None
-        if key is None:
-            continue
-        slot = (key, i)
-        if slot in cur:
+        key, i, val = pdo
+        if (key, i) in cur:
             duplicates += 1
             continue
-        cur[slot] = val
-        stream = "draw_wire.tpdo1" if key == "dw" else f"{joints[i].name}.{key}"
-        lat[stream].append(t - ts)
+        cur[(key, i)] = val
+        lat["draw_wire.tpdo1" if key == "dw" else f"{joints[i].name}.{key}"].append(t - t_sync[-1])
     if len(t_sync) < 3:
         raise CanLogError(f"{source}: {len(t_sync)} SYNC frames (COB-ID 0x080); a trial needs the synchronous "
                           f"PDO traffic of a control session")
+    out = _per_sync(rows, np.asarray(t_sync))
+    out["offsets"] = {s: _stat(v) for s, v in lat.items()}
+    out["emcy"], out["error_frames"], out["unknown_frames"], out["duplicates"] = emcy, errors, unknown, duplicates
+    return out
+
+
+def _per_sync(rows: list[dict], t_sync: np.ndarray) -> dict:
+    """The PDO values of each SYNC's row as arrays (NaN where a frame is missing)."""
     n = len(t_sync)
-    out = {"t_sync": np.asarray(t_sync), "statusword": np.full((n, 5), np.nan), "torque_pm": np.full((n, 5), np.nan),
+    out = {"t_sync": t_sync, "statusword": np.full((n, 5), np.nan), "torque_pm": np.full((n, 5), np.nan),
            "position": np.full((n, 5), np.nan), "velocity": np.full((n, 5), np.nan),
            "controlword": np.full((n, 5), np.nan), "target_pm": np.full((n, 5), np.nan),
            "draw_wire": np.full((n, 3), np.nan)}
@@ -174,8 +194,6 @@ def decode(messages, profile: DeviceProfile, *, source: str = "log") -> dict:
                 out["controlword"][k, i], out["target_pm"][k, i] = val
             else:
                 out["draw_wire"][k] = val
-    out["offsets"] = {s: _stat(v) for s, v in lat.items()}
-    out["emcy"], out["error_frames"], out["unknown_frames"], out["duplicates"] = emcy, errors, unknown, duplicates
     return out
 
 
@@ -218,19 +236,7 @@ def import_can_log(path: str | Path, profile: DeviceProfile, *, max_gap_samples:
     path = Path(path)
     msgs = read_log(path) if messages is None else messages
     dec = decode(msgs, profile, source=str(path))
-    j = profile.joints
-    # keep the span where every drive sends feedback (NMT OPERATIONAL)
-    complete = np.isfinite(dec["position"]).all(axis=1) & np.isfinite(dec["torque_pm"]).all(axis=1)
-    if not complete.any():
-        raise CanLogError(f"{path}: no SYNC is followed by the TPDOs of all five drives (node ids "
-                          f"{[x.node_id for x in j]}); is this a log of a session with this profile ({profile.path})?")
-    # the draw-wire node becomes OPERATIONAL on its own NMT command, and may start a few SYNCs after
-    # the drives: begin (and end) where it sends too, if it ever does
-    if profile.draw_wire is not None:
-        with_dw = complete & np.isfinite(dec["draw_wire"]).all(axis=1)
-        if with_dw.any():
-            complete = with_dw
-    lo, hi = int(np.argmax(complete)), len(complete) - int(np.argmax(complete[::-1]))
+    lo, hi = _complete_span(dec, profile, path)
     t_first = float(dec["t_sync"][lo])
     t = dec["t_sync"][lo:hi] - t_first         # relative first: epoch stamps carry only ~0.2 us
     if sync_period_s is not None:
@@ -239,40 +245,8 @@ def import_can_log(path: str | Path, profile: DeviceProfile, *, max_gap_samples:
         k = int(np.flatnonzero(np.diff(t) <= 0)[0])
         raise CanLogError(f"{path}: SYNC time stamps not increasing at sample {k + lo} (t = {t[k]:.6f} s); "
                           f"the log is not in time order")
-    cpr = np.array([x.encoder_counts_per_rev for x in j], float)
-    dirn = np.array([x.direction for x in j], float)
-    zero = np.array([x.zero_offset_counts for x in j], float)
-    rated = profile.rated_torque_nm
-    streams = {}
-    for i, jp in enumerate(j):
-        streams[f"angle_{jp.name}_rad"] = (cia402.counts_to_rad(dec["position"][lo:hi, i], cpr[i], dirn[i], zero[i]),
-                                           f"{jp.name}.tpdo2")
-        streams[f"torque_{jp.name}_nm"] = (cia402.permille_to_torque(dec["torque_pm"][lo:hi, i], rated[i]),
-                                           f"{jp.name}.tpdo1")
-    have_dw = profile.draw_wire is not None and np.isfinite(dec["draw_wire"][lo:hi]).any()
-    if have_dw:
-        for k, c in enumerate(cia402.DRAW_WIRE_CHANNELS):
-            streams[c] = (dec["draw_wire"][lo:hi, k] * profile.draw_wire.m_per_count, "draw_wire.tpdo1")
-    elif passive_locked:
-        for c in cia402.DRAW_WIRE_CHANNELS:
-            streams[c] = (np.zeros(hi - lo), None)
-    else:
-        raise CanLogError(f"{path}: no draw-wire frames (d1-d3, COB-ID "
-                          f"{'0x%X' % (0x180 + profile.draw_wire.node_id) if profile.draw_wire else 'none in the profile'}); "
-                          f"the trial format needs d1_m..d3_m: pass --passive-locked if P1-P3 were locked (d = 0)")
-    cols, interpolated, cut, cut_reason = {}, {}, None, None
-    for name, (x, stream) in streams.items():
-        filled, nf, first_long = _fill_gaps(x, t, max_gap_samples, stream or name)
-        if nf:
-            interpolated[stream or name] = interpolated.get(stream or name, 0) + nf
-        if first_long is not None:
-            if on_gap == "error":
-                raise CanLogError(f"{path}: stream {stream} ({name}) has a gap of more than {max_gap_samples} "
-                                  f"samples at t = {t[first_long] - t[0]:.4f} s (sample {first_long}); "
-                                  f"increase --max-gap or pass --truncate to end the trial before it")
-            if cut is None or first_long < cut:
-                cut, cut_reason = first_long, f"gap in {stream}"
-        cols[name] = filled
+    streams, have_dw = _streams(dec, profile, lo, hi, passive_locked, path)
+    cols, interpolated, cut, cut_reason = _filled(streams, t, max_gap_samples, on_gap, path)
     if cut is not None:
         if cut < 2:
             raise CanLogError(f"{path}: the first samples already have a gap ({cut_reason}); nothing to import")
@@ -296,6 +270,67 @@ def import_can_log(path: str | Path, profile: DeviceProfile, *, max_gap_samples:
          "d_source": "draw-wire" if have_dw else "passive joints locked (d = 0)"}
     m.update(meta or {})
     return CanImport(cols, m, report)
+
+
+def _complete_span(dec: dict, profile: DeviceProfile, path: Path) -> tuple[int, int]:
+    """SYNC rows ``[lo, hi)`` where every drive sends feedback (NMT OPERATIONAL), and the draw-wire
+    module too if it ever does (it becomes OPERATIONAL on its own NMT command, a few SYNCs later)."""
+    complete = np.isfinite(dec["position"]).all(axis=1) & np.isfinite(dec["torque_pm"]).all(axis=1)
+    if not complete.any():
+        raise CanLogError(f"{path}: no SYNC is followed by the TPDOs of all five drives (node ids "
+                          f"{[x.node_id for x in profile.joints]}); is this a log of a session with this profile "
+                          f"({profile.path})?")
+    if profile.draw_wire is not None:
+        with_dw = complete & np.isfinite(dec["draw_wire"]).all(axis=1)
+        if with_dw.any():
+            complete = with_dw
+    return int(np.argmax(complete)), len(complete) - int(np.argmax(complete[::-1]))
+
+
+def _streams(dec: dict, profile: DeviceProfile, lo: int, hi: int, passive_locked: bool, path: Path):
+    """``({trial column: (values in SI, stream name)}, have draw-wire)`` of the rows ``[lo, hi)``."""
+    j = profile.joints
+    cpr = np.array([x.encoder_counts_per_rev for x in j], float)
+    dirn = np.array([x.direction for x in j], float)
+    zero = np.array([x.zero_offset_counts for x in j], float)
+    rated = profile.rated_torque_nm
+    streams = {}
+    for i, jp in enumerate(j):
+        streams[f"angle_{jp.name}_rad"] = (cia402.counts_to_rad(dec["position"][lo:hi, i], cpr[i], dirn[i], zero[i]),
+                                           f"{jp.name}.tpdo2")
+        streams[f"torque_{jp.name}_nm"] = (cia402.permille_to_torque(dec["torque_pm"][lo:hi, i], rated[i]),
+                                           f"{jp.name}.tpdo1")
+    have_dw = profile.draw_wire is not None and np.isfinite(dec["draw_wire"][lo:hi]).any()
+    if have_dw:
+        for k, c in enumerate(cia402.DRAW_WIRE_CHANNELS):
+            streams[c] = (dec["draw_wire"][lo:hi, k] * profile.draw_wire.m_per_count, "draw_wire.tpdo1")
+    elif passive_locked:
+        for c in cia402.DRAW_WIRE_CHANNELS:
+            streams[c] = (np.zeros(hi - lo), None)
+    else:
+        raise CanLogError(f"{path}: no draw-wire frames (d1-d3, COB-ID "
+                          f"{'0x%X' % (0x180 + profile.draw_wire.node_id) if profile.draw_wire else 'none in the profile'}); "
+                          f"the trial format needs d1_m..d3_m: pass --passive-locked if P1-P3 were locked (d = 0)")
+    return streams, have_dw
+
+
+def _filled(streams: dict, t: np.ndarray, max_gap_samples: int, on_gap: str, path: Path):
+    """Short gaps interpolated; a longer one refused (``on_gap="error"``) or where the trial ends.
+    Returns ``(columns, interpolated samples by stream, cut index or None, why)``."""
+    cols, interpolated, cut, cut_reason = {}, {}, None, None
+    for name, (x, stream) in streams.items():
+        filled, nf, first_long = _fill_gaps(x, t, max_gap_samples, stream or name)
+        if nf:
+            interpolated[stream or name] = interpolated.get(stream or name, 0) + nf
+        if first_long is not None:
+            if on_gap == "error":
+                raise CanLogError(f"{path}: stream {stream} ({name}) has a gap of more than {max_gap_samples} "
+                                  f"samples at t = {t[first_long] - t[0]:.4f} s (sample {first_long}); "
+                                  f"increase --max-gap or pass --truncate to end the trial before it")
+            if cut is None or first_long < cut:
+                cut, cut_reason = first_long, f"gap in {stream}"
+        cols[name] = filled
+    return cols, interpolated, cut, cut_reason
 
 
 def write_trial_from_log(log_path, profile, out, *, overwrite: bool = False, **kw) -> CanImport:

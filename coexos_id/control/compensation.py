@@ -1,27 +1,21 @@
 """Feed-forward torques of R1-R5 from the identified model: Pinocchio + NumPy, no JAX.
 
-Built once from a parameter set (outside the control loop: MJCF export, Pinocchio models, a table
-of the GH kinematics); evaluated every cycle from the five measured joint angles and velocities::
+Built once from an identified model (outside the control loop: Pinocchio models from its MJCF, a
+table of the GH kinematics); evaluated every cycle from the five measured joint angles and velocities::
 
     tau_ff = gravity of the exoskeleton (- the R2 balance spring, which acts in parallel)
            + arm_support * J_exo^T F_support     F_support: cuff wrenches that hold the relaxed arm
            + friction_gain * drive friction      smooth Coulomb/Stribeck + viscous (identified)
            + misalignment_gain * J_exo^T F_mis   F_mis: tissue wrenches of the predicted GH displacement
 
-Everything the controller does not measure is estimated from the identified model:
+Everything the controller does not measure is estimated from the identified model by
+``equilibrium.ArmEquilibrium`` (GH from Eq. 5, passive joints, the arm's rest on its supports);
+the support wrenches are its linear-elastic distribution of the arm's weight over the cuffs and
+the girdle, the misalignment wrenches the tissue model's at the predicted strap positions.  Every
+force law is ``physics.forcelaws``' (the laws the MJX model uses), with NumPy.
 
-* the GH centre follows the paper's Eq. 5 with the identified ``l0`` (tabulated once from
-  ``coexos_id.model.kinematics``) as a function of the humeral elevation;
-* the humerus points from the GH through the upper-arm cuff (the arm is free to rotate about the
-  GH, so radial tissue deflection relaxes; what remains is axial and rotational);
-* released passive joints sit where the kinematics put them (P1/P2 follow the GH horizontally,
-  P3/P4 bring each cuff to its strap, R_ua aligns the cuff with the humerus); locked ones at zero;
-* the support wrenches are the statically admissible cuff and girdle forces of least
-  complementary energy (tissue and girdle compliances), i.e. the linear-elastic distribution
-  of the arm's weight over its supports (Menabrea's theorem);
-* the misalignment wrenches are those of the tissue model (``forcelaws.tissue_wrench`` in
-  NumPy, the law the MJX model uses; Maxwell-slip state carried between cycles) at the predicted strap
-  positions.
+A :class:`Compensator` is built from an ``identified.IdentifiedModel`` (no JAX) or from a
+``Params`` (converted here, which imports ``model.build`` and so JAX).
 
 A property of the Co-Exos geometry worth knowing: R1-R3 intersect at the exoskeleton's shoulder
 centre o2 and the cuffs slide along lines through it, so an axial tissue force (GH displacement
@@ -33,78 +27,18 @@ forearm components.
 from __future__ import annotations
 
 import dataclasses
-import math
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
-from coexos_id.model import names
+from coexos_id.control.equilibrium import ArmEquilibrium, Estimate, Evaluation
+from coexos_id.control.identified import IdentifiedModel
 from coexos_id.physics.forcelaws import (
-    HYSTERESIS_THRESHOLDS_M,
+    DRIVE_W_STRIBECK_RAD_S,
+    balance_spring_torque,
     smooth_friction_force,
-    tissue_wrench,
 )
-
-GH_TABLE_STEP_DEG = 0.05
-
-
-@dataclasses.dataclass(frozen=True)
-class TissueArrays:
-    """The tissue parameters of one participant as NumPy arrays (order ``names.CUFFS``)."""
-    hysteresis_n_per_m: np.ndarray       # (2, N)
-    elastic_n_per_m: np.ndarray          # (2,)
-    viscous_n_s_per_m: np.ndarray
-    radial_stiffness_n_per_m: np.ndarray
-    radial_damping_n_s_per_m: np.ndarray
-    torsion_nm_per_rad: np.ndarray
-    tilt_nm_per_rad: np.ndarray
-    rotational_damping_nm_s_per_rad: np.ndarray
-
-
-def _np_tree(obj):
-    """A parameter dataclass (or pytree of them) with every leaf as a float64 NumPy array."""
-    if dataclasses.is_dataclass(obj):
-        return type(obj)(**{f.name: _np_tree(getattr(obj, f.name)) for f in dataclasses.fields(obj)})
-    return np.asarray(obj, dtype=float)
-
-
-def rotation_between(a, b):
-    """Smallest rotation taking unit vector ``a`` to unit vector ``b`` (Rodrigues). (3,), (3,) -> (3,3)"""
-    v = np.cross(a, b)
-    c = float(a @ b)
-    if c < -1.0 + 1e-12:       # opposite: any perpendicular axis
-        axis = np.cross(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(axis) < 1e-6:
-            axis = np.cross(a, [0.0, 1.0, 0.0])
-        axis /= np.linalg.norm(axis)
-        return 2.0 * np.outer(axis, axis) - np.eye(3)
-    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + vx + vx @ vx / (1.0 + c)
-
-
-def _unit(v):
-    n = float(np.linalg.norm(v))
-    return v / n if n > 1e-12 else v
-
-
-def _sphere_offset(r, u, length):
-    """``s >= 0`` with ``|r + s u| = length`` (the farther root), or the closest approach if none."""
-    ru = float(r @ u)
-    disc = ru * ru - float(r @ r) + length * length
-    return -ru + math.sqrt(disc) if disc >= 0.0 else -ru
-
-
-# ---------------------------------------------------------------------------
-
-@dataclasses.dataclass
-class Estimate:
-    """What the controller believes about the unmeasured state (SI, world frame)."""
-    q_exo: np.ndarray          # (11,) Pinocchio configuration of the exoskeleton
-    q_arm: np.ndarray          # (9,) of the arm: GH slides (3), shoulder quaternion (x, y, z, w), elbow, pronation
-    passive: np.ndarray        # (6,) passive joints, order names.PASSIVE_JOINTS
-    phi_rad: float             # humeral elevation
 
 
 @dataclasses.dataclass
@@ -120,302 +54,34 @@ class Terms:
     residual: float                    # norm of the equilibrium residual after the update [N, N*m]
 
 
-class Compensator:
-    """The controller's model of exoskeleton + arm (one participant, one side, one condition).
+class Compensator(ArmEquilibrium):
+    """The controller's model of exoskeleton + arm (one participant, one side, one condition):
+    the arm's equilibrium (:class:`equilibrium.ArmEquilibrium`) and the feed-forward terms.
 
-    ``locked`` (6,) and ``strapped`` (2,) as in ``physics.Condition``.  The unmeasured state (passive
-    joints, GH, arm) is the quasi-static equilibrium of the relaxed arm strapped to the exoskeleton
-    at the measured R1-R5 angles, without the arm's weight: tissue (``forcelaws`` in NumPy),
-    slider springs and preloads, the exoskeleton's own weight on the passive joints, and the shoulder
-    girdle pulling the GH towards Eq. 5.  Each call takes ``n_iter`` Newton steps from the previous
-    solution (the pose moves little between cycles); the arm's weight is then distributed over the
-    supports as the linear elastic response of the same system.
+    ``model``: an ``IdentifiedModel``, or a ``Params`` for side ``side`` and sex ``sex`` (default
+    right, male).  ``locked`` (6,) and ``strapped`` (2,) as in ``physics.Condition``.
     """
 
-    def __init__(self, p, *, side: str = "right", sex: str = "male", locked=None, strapped=(1.0, 1.0),
-                 friction_w_eps_rad_s: float = 0.05, workdir: str | Path | None = None):
-        from coexos_id.model import build as model
-        from coexos_id.model import kinematics
-        from coexos_id.physics import forces as physics
-        self.side, self.sex = side, sex
-        self.locked = np.ones(6) if locked is None else np.asarray(locked, float)
-        self.strapped = np.asarray(strapped, float)
-        cfg = physics.default_sim_config()
-        self.slip_smoothing = float(cfg.slip_smoothing)
-        self.slip_eps = float(cfg.slip_direction_eps_m)
+    def __init__(self, model, *, side: str | None = None, sex: str | None = None, locked=None,
+                 strapped=(1.0, 1.0), friction_w_eps_rad_s: float = 0.05, workdir: str | Path | None = None):
+        if not isinstance(model, IdentifiedModel):
+            model = IdentifiedModel.from_params(model, side=side or "right", sex=sex or "male")
+        elif (side or model.side, sex or model.sex) != (model.side, model.sex):
+            raise ValueError(f"the identified model is of a {model.sex} {model.side} arm, not a "
+                             f"{sex or model.sex} {side or model.side} one; build it for that side and sex")
+        super().__init__(model, locked=locked, strapped=strapped, workdir=workdir)
         self.w_eps = float(friction_w_eps_rad_s)
-        self.w_stribeck = float(cfg.drive_w_stribeck_rad_s)
-
-        pn = _np_tree(p)
-        dr, sl, part = pn.device.drives, pn.device.sliders, pn.participant
+        self.w_stribeck = DRIVE_W_STRIBECK_RAD_S
+        dr = model.params.device.drives
         self.coulomb = dr.coulomb_nm
         self.stribeck = getattr(dr, "stribeck_nm", np.zeros(5))
         self.viscous = dr.viscous_nm_s_per_rad
         self.balance_r2 = float(dr.balance_r2_nm)
-        self.slider_k, self.slider_pre = sl.stiffness_n_per_m, sl.preload_n
-        t = part.tissue
-        self.tissue = TissueArrays(**{f.name: np.asarray(getattr(t, f.name)) for f in dataclasses.fields(t)})
-        self.l0 = float(part.shoulder.l0_m)
-        self.girdle_k = float(part.shoulder.girdle_stiffness_n_per_m)
 
-        # GH kinematics tabulated once (JAX here, never in the loop)
-        self.gh_phi = np.radians(np.arange(-30.0, 180.0 + 1e-9, GH_TABLE_STEP_DEG))
-        self.gh_table = np.asarray(kinematics.gh_displacement_m(self.gh_phi, self.l0), dtype=float)
-
-        with tempfile.TemporaryDirectory(dir=workdir) as tmp:
-            exo_xml, arm_xml = Path(tmp) / "exo.xml", Path(tmp) / "arm.xml"
-            model.export_mjcf(p, exo_xml, side=side, sex=sex, source=model.MODELS_DIR / "coexos.xml")
-            model.export_mjcf(p, arm_xml, side=side, sex=sex, source=model.MODELS_DIR / "arm.xml")
-            self.exo = pin.buildModelFromMJCF(str(exo_xml))
-            self.arm = pin.buildModelFromMJCF(str(arm_xml))
-            mj = model.base_model(side)
-            self.passive_lo = np.array([mj.jnt_range[mj.joint(j).id][0] for j in names.PASSIVE_JOINTS])
-            self.passive_hi = np.array([mj.jnt_range[mj.joint(j).id][1] for j in names.PASSIVE_JOINTS])
-        self.exo_data, self.arm_data = self.exo.createData(), self.arm.createData()
-        self._eyes: dict[int, np.ndarray] = {}
-        self._index()
-        self.reset()
-
-    # -- layout --------------------------------------------------------------------------------
-    def _index(self):
-        ex, am = self.exo, self.arm
-        jid = {n: ex.getJointId(n) for n in names.EXO_JOINTS}
-        if any(i >= ex.njoints for i in jid.values()):
-            raise RuntimeError(f"Pinocchio exo model lacks joints: {[n for n, i in jid.items() if i >= ex.njoints]}")
-        self.jid = jid
-        self.active_q = np.array([ex.joints[jid[n]].idx_q for n in names.ACTIVE_JOINTS])
-        self.active_v = np.array([ex.joints[jid[n]].idx_v for n in names.ACTIVE_JOINTS])
-        self.passive_q = np.array([ex.joints[jid[n]].idx_q for n in names.PASSIVE_JOINTS])
-        self.passive_v = np.array([ex.joints[jid[n]].idx_v for n in names.PASSIVE_JOINTS])
-        self.cuff_frames = [ex.getFrameId(a) for a, _ in names.CUFF_SITES]
-
-        def joint_containing(key):
-            for i in range(1, am.njoints):
-                if key in am.names[i]:
-                    return i, am.joints[i]
-            raise RuntimeError(f"Pinocchio arm model has no joint named like {key!r}: {list(am.names)}")
-        _, gh = joint_containing(names.GH_X)
-        self.shoulder_jid, sh = joint_containing(names.SHOULDER)
-        _, el = joint_containing(names.ELBOW)
-        self.arm_gh_q, self.arm_gh_v = np.arange(gh.idx_q, gh.idx_q + 3), np.arange(gh.idx_v, gh.idx_v + 3)
-        self.arm_quat_q = np.arange(sh.idx_q, sh.idx_q + 4)
-        self.arm_elbow_q, self.arm_elbow_v = el.idx_q, el.idx_v      # elbow, then pronation
-        self.strap_frames = [am.getFrameId(b) for _, b in names.CUFF_SITES]
-        self.mirror = np.array([-1.0, 1.0, 1.0]) if self.side == "left" else np.ones(3)
-        self.elbow_sign = 1.0 if self.side == "left" else -1.0     # hanging elbow angle, mirrored hinge axis
-
-        # Unknowns of the equilibrium: free passive joints, then the arm's velocity coordinates
-        # (elbow and pronation only when the forearm is strapped; a free forearm hangs).
-        self._set_unknowns(np.zeros(6, bool))
-        t = self.tissue
-        self.k_axial = t.elastic_n_per_m + t.hysteresis_n_per_m.sum(axis=1)
-        self.k_local = [np.array([t.radial_stiffness_n_per_m[c], t.radial_stiffness_n_per_m[c], self.k_axial[c],
-                                  t.tilt_nm_per_rad[c], t.tilt_nm_per_rad[c], t.torsion_nm_per_rad[c]])
-                        for c in range(2)]
-
-    def _set_unknowns(self, measured) -> None:
-        """Unknowns of the equilibrium: the free passive joints that are not measured, then the arm's
-        velocity coordinates (elbow and pronation only when the forearm is strapped; a free forearm hangs)."""
-        self._measured = np.asarray(measured, bool)
-        self.free_passive = np.flatnonzero((self.locked < 0.5) & ~self._measured)
-        arm_vars = list(range(self.arm.nv))
-        if self.strapped[1] < 0.5:
-            arm_vars = [v for v in arm_vars if v not in (self.arm_elbow_v, self.arm_elbow_v + 1)]
-        self.arm_vars = np.array(arm_vars)
-        self.k_passive = np.concatenate([self.slider_k, [0.0, 0.0]])[self.free_passive]
-        self.pre_passive = np.concatenate([self.slider_pre, [0.0, 0.0]])[self.free_passive]
-        self.diag_passive = np.arange(len(self.free_passive))
-        self.gh_rows = np.array([len(self.free_passive) + int(np.flatnonzero(self.arm_vars == v)[0])
-                                 for v in self.arm_gh_v])
-
-    def reset(self) -> None:
-        """Start of a session: forget the tissue's hysteresis state and the equilibrium."""
-        self._slip = np.zeros((2, len(HYSTERESIS_THRESHOLDS_M)))
-        self._axial_prev = np.zeros(2)
-        self._passive = np.zeros(6)
-        self._q_arm = None
-
-    # -- kinematics ----------------------------------------------------------------------------
-    def gh_displacement(self, phi_rad: float) -> np.ndarray:
-        """Eq. 5 with the identified l0: GH displacement from phi = 0 [m] in joint coordinates. (3,)"""
-        return np.array([np.interp(phi_rad, self.gh_phi, self.gh_table[:, k]) for k in range(3)])
-
-    def _exo_q(self, q_active, passive):
-        q = pin.neutral(self.exo)
-        q[self.active_q] = q_active
-        q[self.passive_q] = passive
-        return q
-
-    def _initial_arm(self, q_exo, q_active):
-        """Kinematic guess: the humerus from the Eq. 5 GH through the upper cuff."""
-        ex, ed = self.exo, self.exo_data
-        pin.forwardKinematics(ex, ed, q_exo)
-        pin.updateFramePlacements(ex, ed)
-        cuff = ed.oMf[self.cuff_frames[0]]
-        gh = np.zeros(3)
-        for _ in range(3):
-            u_h = _unit(cuff.translation - self.mirror * gh)
-            gh = self.gh_displacement(math.atan2(math.hypot(u_h[0], u_h[1]), -u_h[2]))
-        z_h = _unit(self.mirror * gh - cuff.translation)
-        R_h = rotation_between(cuff.rotation[:, 2], z_h) @ cuff.rotation
-        qa = pin.neutral(self.arm)
-        qa[self.arm_gh_q] = gh
-        qa[self.arm_quat_q] = pin.Quaternion(R_h).coeffs()
-        qa[self.arm_elbow_q], qa[self.arm_elbow_q + 1] = q_active[3], q_active[4]
-        return qa
-
-    def _hang_forearm(self, qa):
-        if self.strapped[1] < 0.5:
-            pin.forwardKinematics(self.arm, self.arm_data, qa)
-            R_h = self.arm_data.oMi[self.shoulder_jid].rotation
-            qa[self.arm_elbow_q] = math.atan2(self.elbow_sign * R_h[2, 0], R_h[2, 2])
-            qa[self.arm_elbow_q + 1] = 0.0
-
-    def _evaluate(self, q_exo, q_arm, slip, axial_prev) -> "_Eval":
-        """Residual generalized forces of the unknowns, their stiffness, and what the terms need."""
-        ex, ed, am, ad = self.exo, self.exo_data, self.arm, self.arm_data
-        pin.computeJointJacobians(ex, ed, q_exo)
-        pin.updateFramePlacements(ex, ed)
-        pin.computeJointJacobians(am, ad, q_arm)
-        pin.updateFramePlacements(am, ad)
-        fp, av, pv = self.free_passive, self.arm_vars, self.passive_v[self.free_passive]
-        n = len(fp) + len(av)
-        r = np.zeros(n)
-        K = np.zeros((n, n))
-        W = np.zeros((2, 6))
-        ev = _Eval(r=r, K=K, W=W, J_exo=[None, None], J_rel=[None, None], K_cuff=[None, None],
-                   slip=slip.copy(), axial=axial_prev.copy(), phi=0.0)
-        zero = np.zeros(3)
-        for c in range(2):
-            J_e = pin.getFrameJacobian(ex, ed, self.cuff_frames[c], pin.LOCAL_WORLD_ALIGNED)
-            ev.J_exo[c] = J_e
-            if self.strapped[c] < 0.5:
-                continue
-            J_a = pin.getFrameJacobian(am, ad, self.strap_frames[c], pin.LOCAL_WORLD_ALIGNED)
-            cuff, strap = ed.oMf[self.cuff_frames[c]], ad.oMf[self.strap_frames[c]]
-            R = cuff.rotation
-            f, t, ev.slip[c], ev.axial[c], _ = tissue_wrench(
-                cuff.translation, R, strap.translation, strap.rotation, zero, zero, slip[c],
-                axial_prev[c], self.tissue, c, self.slip_smoothing, self.slip_eps)
-            W[c, :3], W[c, 3:] = f, t
-            J_rel = np.concatenate([-J_e[:, pv], J_a[:, av]], axis=1)          # (6, n)
-            k = self.k_local[c]
-            Kc = np.zeros((6, 6))
-            Kc[:3, :3] = (R * k[:3]) @ R.T
-            Kc[3:, 3:] = (R * k[3:]) @ R.T
-            r += J_rel.T @ W[c]
-            K += J_rel.T @ (Kc @ J_rel)
-            ev.J_rel[c], ev.K_cuff[c] = J_rel, Kc
-        if len(fp):                 # passive joints: springs with preload and the exoskeleton's weight
-            g_exo = pin.computeGeneralizedGravity(ex, ed, q_exo)
-            d = q_exo[self.passive_q[fp]]
-            r[:len(fp)] += -(self.k_passive * d + self.pre_passive) - g_exo[pv]
-            K[self.diag_passive, self.diag_passive] += self.k_passive
-        R_h = ad.oMi[self.shoulder_jid].rotation          # shoulder girdle on the GH slides
-        ev.phi = math.atan2(math.hypot(R_h[0, 2], R_h[1, 2]), R_h[2, 2])
-        r[self.gh_rows] += -self.girdle_k * (q_arm[self.arm_gh_q] - self.gh_displacement(ev.phi))
-        K[self.gh_rows, self.gh_rows] += self.girdle_k
-        return ev
-
-    def _solve(self, q_exo, ev: "_Eval", extra=None):
-        """Newton step (and the response to ``extra`` loads, (n,)) with the passive joints that rest on
-        an end stop and are pushed into it held there (projected Newton on the active set)."""
-        n = len(ev.r)
-        held = self._at_stop(q_exo, ev.r)
-        rhs = ev.r if extra is None else np.stack([ev.r, extra], axis=1)
-        if held.any():
-            idx = np.flatnonzero(~held)
-            sol = np.zeros((n,) + rhs.shape[1:])
-            sol[idx] = np.linalg.solve(ev.K[np.ix_(idx, idx)] + self._eps_eye(len(idx)), rhs[idx])
-        else:
-            sol = np.linalg.solve(ev.K + self._eps_eye(n), rhs)
-        return (sol, None) if extra is None else (sol[:, 0], sol[:, 1])
-
-    def _eps_eye(self, n):
-        e = self._eyes.get(n)
-        if e is None:
-            e = self._eyes[n] = 1e-9 * np.eye(n)
-        return e
-
-    def _step(self, q_exo, q_arm, dx):
-        """Apply a Newton step (at most 2 cm or 0.02 rad), projected on the passive joints' ranges."""
-        big = float(np.abs(dx).max()) if len(dx) else 0.0
-        if big > 0.02:
-            dx = dx * (0.02 / big)
-        fp = self.free_passive
-        q_exo = q_exo.copy()
-        if len(fp):
-            qp = self.passive_q[fp]
-            q_exo[qp] = np.minimum(np.maximum(q_exo[qp] + dx[:len(fp)], self.passive_lo[fp]), self.passive_hi[fp])
-        v = np.zeros(self.arm.nv)
-        v[self.arm_vars] = dx[len(fp):]
-        q_arm = pin.integrate(self.arm, q_arm, v)
-        self._hang_forearm(q_arm)
-        return q_exo, q_arm
-
-    def _at_stop(self, q_exo, r) -> np.ndarray:
-        """Unknowns held by an end stop: passive joints at a range limit with the residual pushing out."""
-        out = np.zeros(len(r), bool)
-        fp = self.free_passive
-        if len(fp):
-            qp = q_exo[self.passive_q[fp]]
-            out[:len(fp)] = (((qp <= self.passive_lo[fp] + 1e-9) & (r[:len(fp)] < 0))
-                             | ((qp >= self.passive_hi[fp] - 1e-9) & (r[:len(fp)] > 0)))
-        return out
-
-    def _residual_norm(self, q_exo, ev) -> float:
-        """Equilibrium residual [N, N*m], ignoring passive joints held by an end stop (it carries them)."""
-        r = np.where(self._at_stop(q_exo, ev.r), 0.0, ev.r)
-        return float(np.linalg.norm(r))
-
-    def equilibrium(self, q_active, n_iter: int = 1, *, advance: bool = True, measured_d_m=None):
-        """The relaxed-arm equilibrium at the measured angles, ``n_iter`` Newton evaluations from the
-        previous solution (30 at least on the first call).  Returns ``(estimate, evaluation)``; the
-        evaluation's wrenches belong to the estimate, the solution carried to the next call is one
-        Newton step further.
-
-        ``measured_d_m``: draw-wire readings of P1-P3 [m] (3,) when the device has them; released
-        sliders then sit where they are measured instead of where the model puts them (slider
-        friction leaves a wide band of positions in which a slider can rest).
-        """
-        q_active = np.asarray(q_active, float)
-        measured = np.zeros(6, bool)
-        passive0 = self._passive.copy()
-        if measured_d_m is not None:
-            measured[:3] = self.locked[:3] < 0.5
-            passive0[:3] = np.where(measured[:3], np.asarray(measured_d_m, float), passive0[:3])
-        if not np.array_equal(measured, self._measured):
-            self._set_unknowns(measured)
-        q_exo = self._exo_q(q_active, passive0)
-        first = self._q_arm is None
-        q_arm = self._initial_arm(q_exo, q_active) if first else self._q_arm.copy()
-        self._hang_forearm(q_arm)
-        n_iter = max(n_iter, 30) if first else max(n_iter, 1)
-        for k in range(n_iter):
-            ev = self._evaluate(q_exo, q_arm, self._slip, self._axial_prev)
-            if k < n_iter - 1:
-                q_exo, q_arm = self._step(q_exo, q_arm, self._solve(q_exo, ev)[0])
-        est = Estimate(q_exo=q_exo, q_arm=q_arm, passive=q_exo[self.passive_q].copy(), phi_rad=ev.phi)
-        ev.residual = self._residual_norm(q_exo, ev)
-        # the arm's weight: the linear elastic response of the same system (one solve with the step)
-        g = pin.computeGeneralizedGravity(self.arm, self.arm_data, q_arm)     # torques that would hold the arm
-        load = np.concatenate([np.zeros(len(self.free_passive)), -g[self.arm_vars]])
-        dx, dx_load = self._solve(q_exo, ev, load)
-        ev.support = np.zeros((2, 6))
-        for c in range(2):
-            if self.strapped[c] > 0.5:
-                ev.support[c] = -ev.K_cuff[c] @ (ev.J_rel[c] @ dx_load)
-        if advance:
-            nxt_exo, nxt_arm = self._step(q_exo, q_arm, dx)
-            self._slip, self._axial_prev = ev.slip, ev.axial
-            self._passive, self._q_arm = nxt_exo[self.passive_q].copy(), nxt_arm
-        return est, ev
-
-    # -- terms ---------------------------------------------------------------------------------
     def gravity(self, q_exo) -> np.ndarray:
         """Drive torques that hold the exoskeleton against gravity, less the R2 balance spring. (5,)"""
         g = pin.computeGeneralizedGravity(self.exo, self.exo_data, q_exo)[self.active_v]
-        g[1] -= self.balance_r2 * math.sin(q_exo[self.active_q[1]])
+        g[1] -= balance_spring_torque(q_exo[self.active_q[1]], self.balance_r2)
         return g
 
     def friction(self, w) -> np.ndarray:
@@ -423,7 +89,7 @@ class Compensator:
         w = np.asarray(w, float)
         return -smooth_friction_force(w, self.coulomb, self.stribeck, self.w_eps, self.w_stribeck) + self.viscous * w
 
-    def support(self, est: Estimate, ev: "_Eval") -> np.ndarray:
+    def support(self, est: Estimate, ev: Evaluation) -> np.ndarray:
         """Cuff wrenches on the arm (2, 6) that carry the arm's weight: the linear elastic response of
         the equilibrium to the arm's gravity (tissue, springs and girdle share it by stiffness)."""
         return ev.support
@@ -454,18 +120,3 @@ class Compensator:
         """Torque-sensor reading the model predicts at rest with the brakes holding (relaxed arm). (5,)"""
         t = self.terms(q_active, np.zeros(5), n_iter=n_iter, advance=False, measured_d_m=measured_d_m)
         return t.gravity_nm + arm_support * t.support_nm + t.misalignment_nm
-
-
-@dataclasses.dataclass
-class _Eval:
-    r: np.ndarray                  # residual generalized forces of the unknowns
-    K: np.ndarray                  # their stiffness (Gauss-Newton: tissue J^T K J + springs + girdle)
-    W: np.ndarray                  # (2, 6) tissue wrenches on the arm, world
-    J_exo: list                    # cuff Jacobians of the exoskeleton (6, 11)
-    J_rel: list                    # (6, n) Jacobians of the strap-minus-cuff motion
-    K_cuff: list                   # (6, 6) tissue stiffness in world axes
-    slip: np.ndarray
-    axial: np.ndarray
-    phi: float
-    residual: float = 0.0
-    support: np.ndarray | None = None      # (2, 6) wrenches that carry the arm's weight

@@ -11,19 +11,21 @@ schedule must fit the cycle on a real bus.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from coexos_id.fileio import read_toml
 from coexos_id.model import names
 
 CONTROLLER_DIR = Path(__file__).resolve().parent.parent.parent / "controller"
 DEFAULT_PROFILE = CONTROLLER_DIR / "coexos.toml"
+EXO_MJCF = CONTROLLER_DIR.parent / "models" / "coexos.xml"     # the joint ranges the limits are checked against
 MODES = ("passive", "transparent", "assist", "resistance")
-# The simulated device's participants (simdevice.Participant; simulation only).
+# The simulated device's participants (sim.plant.Participant; simulation only).
 PARTICIPANTS = ("relaxed", "active", "adapting")
 # Software position limits may reach this far beyond a joint range of the MJCF: the device rests on
 # mechanical end stops (R2 = 0 with the arm hanging), and resting there must not be a fault.
@@ -241,12 +243,9 @@ def load_profile(path: str | Path = DEFAULT_PROFILE, *, real_bus: bool = True) -
     the simulated bus has no bandwidth limit, so the simulation passes ``False``.
     """
     path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ProfileError(f"{path}: no such device profile (the default is {DEFAULT_PROFILE})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ProfileError(f"{path}: not valid TOML ({e})") from None
+    if not path.exists():
+        raise ProfileError(f"{path}: no such device profile (the default is {DEFAULT_PROFILE})")
+    doc = read_toml(path, "device profile", ProfileError)
     problems: list[str] = []
     known_tables = {"device", "bus", "safety", "joints", "modes", "draw_wire", "estop"}
     for key in sorted(set(doc) - known_tables):
@@ -302,9 +301,11 @@ def load_profile(path: str | Path = DEFAULT_PROFILE, *, real_bus: bool = True) -
     return profile
 
 
+@functools.lru_cache(maxsize=1)
 def _mjcf_ranges() -> dict[str, tuple[float, float]]:
-    from coexos_id.model import build as model
-    m = model.base_model("right")
+    """Ranges of R1-R5 in ``models/coexos.xml`` (compiled by MuJoCo directly: no JAX here)."""
+    import mujoco
+    m = mujoco.MjModel.from_xml_path(str(EXO_MJCF))
     return {j: tuple(float(x) for x in m.jnt_range[m.joint(j).id]) for j in names.ACTIVE_JOINTS}
 
 

@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import sys
-import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -23,10 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from coexos_id.control import canlog
-from coexos_id.control.bus import BusLog, Master, MasterError
-from coexos_id.control.loop import LOG_COLUMNS, ControlLoop, LoopConfig, RunResult
+from coexos_id.control.bus import Master, MasterError
+from coexos_id.control.buslog import BusLog
+from coexos_id.control.loop import ControlLoop, LoopConfig
 from coexos_id.control.profile import DEFAULT_PROFILE, DeviceProfile, load_profile
+from coexos_id.control.runlog import LOG_COLUMNS, RunResult
 from coexos_id.control.safety import EStopInput, SafetyLayer
+from coexos_id.fileio import write_atomic, write_json_atomic
 from coexos_id.model import names
 
 
@@ -44,7 +45,7 @@ class SessionConfig:
     spec: object = None                    # protocol.TrialSpec of the task (default: Experiment IV, locked)
     participant: str = "relaxed"           # simulation only
     effort: float = 1.0                    # simulation only
-    faults: tuple = ()                     # simulation only: simdevice.FaultSpec
+    faults: tuple = ()                     # simulation only: sim.faults.FaultSpec
     plant_params_path: Path | None = None  # simulation only: the "true" parameters (default: params_path)
     out_dir: Path = Path("out/control")
     overwrite: bool = False
@@ -90,13 +91,13 @@ def build_sim_device(profile: DeviceProfile, bus, p, spec, *, side="right", sex=
     """The simulated device (plant + drives) on ``bus`` for parameters ``p`` and task ``spec``.
 
     ``plant="light"``: the cheap stand-in plant (timing the controller, no physics)."""
-    from coexos_id.control.simdevice import LightPlant, SimDevice
+    from coexos_id.control.sim.device import SimDevice
+    from coexos_id.control.sim.plant import LightPlant, Participant, Plant
     if plant == "light":
         return SimDevice(profile, bus, LightPlant(_start_pose(spec), seed=seed), faults=faults, seed=seed,
                          sync_time=sync_time)
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=True)
-    from coexos_id.control.simdevice import Participant, Plant
     sim = _simulator(side, sex)
     part = Participant(participant, sim, spec, effort=effort)
     plant = Plant(sim, p, spec.condition(), spec, participant=part, seed=seed, metrics=metrics)
@@ -134,64 +135,32 @@ REALTIME_SWITCH_INTERVAL_S = 2e-4
 
 def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
     """Run one session; ``on_ready(loop)`` is called just before the loop starts (e.g. to hook stop)."""
-    import can
     if cfg.realtime:
         sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
-    from coexos_id.control.simdevice import MASTER_SIDE, FaultyBus, SyncClock
+    from coexos_id.control.sim.faults import MASTER_SIDE, FaultyBus, SyncClock
+    from coexos_id.model import paramfile
     from coexos_id.model import params as params_lib
     spec = _spec(cfg)
-    profile = (cfg.profile_path if isinstance(cfg.profile_path, DeviceProfile)
-               else load_profile(cfg.profile_path, real_bus=not cfg.sim))
-    if cfg.sync_hz is not None:
-        profile = profile.with_sync_hz(cfg.sync_hz)
-        if not cfg.sim:
-            from coexos_id.control.profile import check_schedule
-            check_schedule(profile)
-    p = params_lib.load(cfg.params_path) if cfg.params_path else params_lib.default_params()
+    profile = _session_profile(cfg)
+    p = paramfile.load(cfg.params_path) if cfg.params_path else params_lib.default_params()
     law = make_law(profile, cfg.mode, p, spec, side=cfg.side, sex=cfg.sex, feedforward=cfg.feedforward)
     law.comp.terms(_start_pose(spec), np.zeros(5), n_iter=40)   # solve the model once before the loop
     out = Path(cfg.out_dir)
     prepare_out_dir(out, cfg.overwrite)
     bus_log = BusLog(out / "bus.blf") if cfg.bus_log else None
-    device = child = None
-    master_faults = [f for f in cfg.faults if f.kind in MASTER_SIDE]
     try:
-        truth = params_lib.load(cfg.plant_params_path) if (cfg.sim and cfg.plant_params_path) else p
+        truth = paramfile.load(cfg.plant_params_path) if (cfg.sim and cfg.plant_params_path) else p
+        inner, device, child = _open_bus(cfg, profile, spec, truth)
     except BaseException:
         if bus_log is not None:
             bus_log.close()
         raise
-    try:
-        if cfg.sim and (not cfg.realtime or cfg.plant == "light"):
-            # lock-step (or the light plant, cheap enough to share the process): virtual bus in this process
-            channel = f"coexos-sim-{uuid.uuid4().hex[:8]}"
-            device = build_sim_device(profile, can.Bus(interface="virtual", channel=channel), truth, spec,
-                                      side=cfg.side, sex=cfg.sex, participant=cfg.participant, effort=cfg.effort,
-                                      faults=cfg.faults, seed=cfg.seed, sync_time=not cfg.realtime, plant=cfg.plant)
-            device.start()
-            inner = can.Bus(interface="virtual", channel=channel)
-        elif cfg.sim:                                # real time: device in its own process, loopback TCP
-            child, port, channel = spawn_sim_device(cfg, spec, profile)
-            inner = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel=channel, tcp_tune=True)
-        else:
-            try:
-                inner = can.Bus(interface=cfg.interface, channel=cfg.channel, bitrate=profile.bus.bitrate,
-                                **dict(cfg.bus_kwargs))
-            except (ValueError, TypeError) as e:       # bad arguments for that interface
-                raise can.CanError(str(e)) from None
-    except (can.CanError, OSError, ImportError) as e:
-        if bus_log is not None:
-            bus_log.close()
-        if child is not None:
-            stop_child(child)
-        where = "the simulated device's bus" if cfg.sim else f"CAN interface {cfg.interface!r} channel {cfg.channel!r}"
-        raise MasterError(f"cannot open {where}: {e}") from None
+    master_faults = [f for f in cfg.faults if f.kind in MASTER_SIDE]
     master_bus = (FaultyBus(inner, master_faults, SyncClock(profile.bus.period_s), count_sync=True)
                   if master_faults else inner)
     estop = (EStopInput(profile.estop.timeout_ms * 1e-3, profile.estop.required) if profile.estop is not None else None)
     master = Master(profile, master_bus, bus_log=bus_log, estop=estop, sync_time=cfg.sim and not cfg.realtime)
-    safety = SafetyLayer(profile)
-    loop = ControlLoop(profile, master, law, safety,
+    loop = ControlLoop(profile, master, law, SafetyLayer(profile),
                        LoopConfig(mode=cfg.mode, duration_s=cfg.duration_s, realtime=cfg.realtime,
                                   stop_on_fault=cfg.stop_on_fault, lockstep_wait_s=cfg.lockstep_wait_s), estop=estop)
     close_problems: list[str] = []
@@ -213,23 +182,70 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
             bus_log.close()
     summary = _summary(cfg, profile, spec, result, close_problems, t_start, bus_log)
     if cfg.write_trial and cfg.bus_log:
-        try:
-            meta = _trial_meta(cfg, profile, spec, summary)
-            imp = canlog.import_can_log(out / "bus.blf", profile, on_gap="truncate",
-                                        passive_locked=all(j in spec.locked for j in names.SLIDERS[:3]), meta=meta,
-                                        sync_period_s=profile.bus.period_s if (cfg.sim and not cfg.realtime) else None)
-            if law.q_ref is not None:
-                _add_reference(imp, result)
-            from coexos_id.data import trialio
-            trialio.write_trial(out / "trial.parquet", imp.columns, imp.meta, overwrite=True)
-            summary["trial"] = {"path": str(out / "trial.parquet"), **{k: imp.report[k] for k in (
-                "samples", "sample_rate_hz", "duration_s", "time_offsets", "truncated_at_s")}}
-        except canlog.CanLogError as e:
-            summary["trial"] = {"error": str(e)}
+        summary["trial"] = _write_trial(cfg, profile, spec, result, law, out, summary)
     _write_control_log(out / "control_log.parquet", result)
-    from coexos_id.model.params import write_json_atomic
     write_json_atomic(out / "summary.json", summary)
     return SessionResult(result, out, summary, device, master)
+
+
+def _session_profile(cfg: SessionConfig) -> DeviceProfile:
+    profile = (cfg.profile_path if isinstance(cfg.profile_path, DeviceProfile)
+               else load_profile(cfg.profile_path, real_bus=not cfg.sim))
+    if cfg.sync_hz is not None:
+        profile = profile.with_sync_hz(cfg.sync_hz)
+        if not cfg.sim:
+            from coexos_id.control.profile import check_schedule
+            check_schedule(profile)
+    return profile
+
+
+def _open_bus(cfg: SessionConfig, profile: DeviceProfile, spec, truth):
+    """The master's python-can bus -> ``(bus, simulated device in this process, device's process)``:
+    the simulated device in this process (lock-step, or the light plant), in its own (real time), or
+    the real interface.  Raises :class:`MasterError` naming the bus when it cannot be opened."""
+    import can
+    device = child = None
+    try:
+        if cfg.sim and (not cfg.realtime or cfg.plant == "light"):
+            # lock-step (or the light plant, cheap enough to share the process): virtual bus in this process
+            channel = f"coexos-sim-{uuid.uuid4().hex[:8]}"
+            device = build_sim_device(profile, can.Bus(interface="virtual", channel=channel), truth, spec,
+                                      side=cfg.side, sex=cfg.sex, participant=cfg.participant, effort=cfg.effort,
+                                      faults=cfg.faults, seed=cfg.seed, sync_time=not cfg.realtime, plant=cfg.plant)
+            device.start()
+            return can.Bus(interface="virtual", channel=channel), device, None
+        if cfg.sim:                                  # real time: device in its own process, loopback TCP
+            child, port, channel = spawn_sim_device(cfg, spec, profile)
+            return (can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel=channel, tcp_tune=True),
+                    None, child)
+        try:
+            return (can.Bus(interface=cfg.interface, channel=cfg.channel, bitrate=profile.bus.bitrate,
+                            **dict(cfg.bus_kwargs)), None, None)
+        except (ValueError, TypeError) as e:       # bad arguments for that interface
+            raise can.CanError(str(e)) from None
+    except (can.CanError, OSError, ImportError) as e:
+        if child is not None:
+            stop_child(child)
+        where = "the simulated device's bus" if cfg.sim else f"CAN interface {cfg.interface!r} channel {cfg.channel!r}"
+        raise MasterError(f"cannot open {where}: {e}") from None
+
+
+def _write_trial(cfg: SessionConfig, profile: DeviceProfile, spec, result: RunResult, law, out: Path,
+                 summary: dict) -> dict:
+    """``trial.parquet`` decoded from ``bus.blf``; the summary's ``trial`` entry (or the reason there is none)."""
+    try:
+        meta = _trial_meta(cfg, profile, spec, summary)
+        imp = canlog.import_can_log(out / "bus.blf", profile, on_gap="truncate",
+                                    passive_locked=all(j in spec.locked for j in names.SLIDERS[:3]), meta=meta,
+                                    sync_period_s=profile.bus.period_s if (cfg.sim and not cfg.realtime) else None)
+        if law.q_ref is not None:
+            _add_reference(imp, result)
+        from coexos_id.data import trialio
+        trialio.write_trial(out / "trial.parquet", imp.columns, imp.meta, overwrite=True)
+        return {"path": str(out / "trial.parquet"), **{k: imp.report[k] for k in (
+            "samples", "sample_rate_hz", "duration_s", "time_offsets", "truncated_at_s")}}
+    except canlog.CanLogError as e:
+        return {"error": str(e)}
 
 
 def _start_pose(spec) -> np.ndarray:
@@ -291,7 +307,7 @@ def serve_sim_device(profile: DeviceProfile, p, spec, *, port: int = 29536, chan
 
     import can
 
-    from coexos_id.control.simdevice import SocketcandHub
+    from coexos_id.control.sim.hub import SocketcandHub
     sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     hub = SocketcandHub(channel, port)
     device = build_sim_device(profile, can.Bus(interface="virtual", channel=channel), p, spec, side=side, sex=sex,
@@ -368,14 +384,4 @@ def _write_control_log(path: Path, result: RunResult) -> None:
     table = pa.table({c: pa.array(result.log[:, i]) for i, c in enumerate(LOG_COLUMNS)})
     table = table.replace_schema_metadata({b"coexos-id": json.dumps(
         {"format": "coexos-id/control-log", "version": 1, "period_s": result.period_s}).encode()})
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        pq.write_table(table, tmp, compression="zstd")
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, lambda tmp: pq.write_table(table, str(tmp), compression="zstd"))

@@ -4,22 +4,15 @@
 ``datasets/README.md`` schema) and, apart from it, ``out/truth.json`` with the
 parameters the data were made with, so a fit can be scored against them.
 
+Who is drawn (the device, the participants, their spreads and measurement errors) is
+``coexos_id.data.population``; this module runs the protocol on them and writes the files.
+
 Randomness: one ``numpy.random.SeedSequence(seed, spawn_key=...)`` per
 purpose -- ``(0,)`` the device, ``(1, k, 0)`` participant ``k``'s body and
 tissue, ``(1, k, 1 + j)`` the sensors of its trial ``j``.  Participant ``k`` is
 therefore the same person whatever the cohort size, and the same seed gives
 the same bytes (on the same JAX backend and batching mode: XLA programs for CPU
 and GPU round differently).
-
-Priors (``PRIORS`` below; ``datasets/README.md`` has the table with sources).
-Every prior is centred on ``params.default_params()`` for the participant's
-stature, mass and sex; multiplicative spreads are log-normal (``sd`` of the
-log), additive ones normal.  Values are clipped into the parameters' physical
-bounds.  Anthropometrics: stature normal around 1.77 m (sd 0.065 m), body mass
-from a log-normal BMI around the paper's mean (72 kg at 1.77 m, sd of the log
-0.10) -- the paper's cohort of 20 healthy adults (§3.1).  The manifest
-records what a lab would measure (stature, mass, segment lengths, l0, strap
-positions) with the measurement errors of ``MeasurementError``.
 """
 
 from __future__ import annotations
@@ -27,98 +20,44 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
 import os
-import re
 import shutil
 import sys
 import tempfile
 import time
 import types
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from coexos_id.data import datasets, trialio
+from coexos_id import fileio
+from coexos_id.data import trialio
+from coexos_id.data.datasets import validate
+from coexos_id.data.manifest import write_manifest
+from coexos_id.data.population import (
+    DrawnParticipant,
+    MeasurementError,
+    draw_device,
+    draw_participant,
+    participant_id,
+    rng_for,
+)
+from coexos_id.data.schema import (
+    PROTOCOL_FIELDS,
+    SIDES,
+    Manifest,
+    StreamInfo,
+    TrialInfo,
+)
 from coexos_id.experiments import protocol, sensors
 from coexos_id.model import names
-from coexos_id.model.anthropometry import REFERENCE_HEIGHT_M, REFERENCE_WEIGHT_KG
 
 TRUTH = "truth.json"
 DATASET_DIR = "dataset"
 TRUTH_FORMAT = "coexos-id/cohort-truth"
 TRUTH_VERSION = 1
 SOURCE = "coexos-id simulate-cohort"
-
-
-# ---------------------------------------------------------------------------
-# Priors
-
-@dataclasses.dataclass(frozen=True)
-class Prior:
-    """Spread of one group of flat parameters around the defaults.
-
-    ``kind``: ``"lognormal"`` (value * exp(N(0, sd))), ``"normal"`` (value +
-    N(0, sd), in the parameter's SI unit) or ``"fixed"``.  ``pattern`` is a
-    regular expression on the flat name; the first matching prior applies.
-    """
-    pattern: str
-    kind: str
-    sd: float
-    why: str
-
-
-# Device: drawn once per cohort (one machine).
-DEVICE_PRIORS = (
-    Prior(r"^sliders\.\w+\.stiffness_n_per_m$", "lognormal", 0.10, "spring-rate tolerance of stock springs, +-10 %"),
-    Prior(r"^sliders\.\w+\.preload_n$", "normal", 1.0, "assembly preload, +-1 N"),
-    Prior(r"^sliders\.\w+\.(coulomb_n|stribeck_n)$", "lognormal", 0.30, "linear-guide friction varies with "
-                                                                          "preload and lubrication"),
-    Prior(r"^sliders\.\w+\.viscous_n_s_per_m$", "lognormal", 0.30, "lubricant viscosity"),
-    Prior(r"^drives\.\w+\.(coulomb_nm|stribeck_nm|viscous_nm_s_per_rad)$", "lognormal", 0.25, "harmonic-drive friction "
-                                                                                   "varies unit to unit"),
-    Prior(r"^drives\.\w+\.armature_kg_m2$", "fixed", 0.0, "datasheet rotor inertia (not identified)"),
-    Prior(r"^drives\.R2\.balance_r2_nm$", "lognormal", 0.15, "balance-spring setting"),
-)
-# Participant: drawn per person.  Tissue banks get a common factor per cuff
-# (people differ in tissue stiffness) times a small factor per element.
-PARTICIPANT_PRIORS = (
-    Prior(r"^tissue\.\w+\.hysteresis_\w+$", "lognormal", 0.15, "per element, on top of a per-cuff factor "
-                                                               "(TISSUE_SCALE_SD)"),
-    Prior(r"^tissue\.\w+\.(elastic|viscous)_n(_s)?_per_m$", "lognormal", 0.30, "soft-tissue stiffness and "
-                                                                                "damping differ between people"),
-    Prior(r"^tissue\.\w+\.radial_stiffness_n_per_m$", "lognormal", 0.20, "2.1-4.5 N/mm reported (DESIGN §4)"),
-    Prior(r"^tissue\.\w+\.(radial_damping|rotational_damping)_\w+$", "lognormal", 0.30, "tissue damping"),
-    Prior(r"^tissue\.\w+\.(torsion|tilt)_nm_per_rad$", "lognormal", 0.25, "0.03 N*m/deg reported (DESIGN §4)"),
-    Prior(r"^shoulder\.l0_m$", "lognormal", 0.05, "|SG| scales with stature (set below), +-5 % between people"),
-    Prior(r"^shoulder\.girdle_\w+$", "lognormal", 0.30, "shoulder-girdle stiffness and damping"),
-    Prior(r"^arm\.\w+_length_m$", "lognormal", 0.03, "segment length beyond stature scaling (de Leva: ~3 %)"),
-    Prior(r"^arm\.\w+_mass_kg$", "lognormal", 0.05, "segment mass beyond de Leva's fractions"),
-    Prior(r"^geometry\.d0_m$", "normal", 0.003, "lifting-column set-up of d0 = 30 mm, +-3 mm"),
-    Prior(r"^geometry\.\w+_strap_m$", "normal", 0.008, "strap placement, +-8 mm"),
-)
-PRIORS = DEVICE_PRIORS + PARTICIPANT_PRIORS
-TISSUE_SCALE_SD = 0.30          # per-cuff common factor of the hysteresis bank (log sd)
-HEIGHT_MEAN_M, HEIGHT_SD_M = REFERENCE_HEIGHT_M, 0.065
-BMI_MEDIAN = REFERENCE_WEIGHT_KG / REFERENCE_HEIGHT_M ** 2
-BMI_LOG_SD = 0.10
-HEIGHT_RANGE_M = (1.55, 2.00)
-FEMALE_HEIGHT_RATIO = 0.93      # typical female/male stature ratio, for mixed cohorts
-
-
-@dataclasses.dataclass(frozen=True)
-class MeasurementError:
-    """Errors of what the lab measures and writes into the manifest (sd, SI)."""
-    height_sd_m: float = 0.005
-    weight_sd_kg: float = 0.3
-    length_sd_m: float = 0.005      # segment lengths between bony landmarks, tape measure
-    l0_sd_m: float = 0.005          # motion capture of the shoulder girdle (paper §3.1)
-    setup_sd_m: float = 0.002       # d0 and strap positions
-
-    @staticmethod
-    def exact() -> "MeasurementError":
-        return MeasurementError(0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 # ---------------------------------------------------------------------------
@@ -179,8 +118,8 @@ class CohortConfig:
             raise ValueError(f"sample_rate_hz = {self.sample_rate_hz}: the simulation logs at 1 kHz; give 1-1000 Hz")
         if not 0.0 <= self.female_fraction <= 1.0:
             raise ValueError("female_fraction must be in [0, 1]")
-        if self.side not in datasets.SIDES:
-            raise ValueError(f"side must be one of {datasets.SIDES}")
+        if self.side not in SIDES:
+            raise ValueError(f"side must be one of {SIDES}")
         if not self.protocol:
             raise ValueError("the protocol has no trials")
 
@@ -199,114 +138,6 @@ class CohortConfig:
                 "female_fraction": self.female_fraction, "side": self.side,
                 "sensors": dataclasses.asdict(self.sensors), "measurement": dataclasses.asdict(self.measurement)}
 
-
-# ---------------------------------------------------------------------------
-# Drawing participants (pure given a Generator)
-
-def _rng(seed: int, *key: int) -> np.random.Generator:
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=key)))
-
-
-def _prior_for(name: str, priors) -> Prior | None:
-    for pr in priors:
-        if re.match(pr.pattern, name):
-            return pr
-    return None
-
-
-def _perturb(values: dict[str, float], names_: list[str], priors, rng: np.random.Generator) -> dict[str, float]:
-    """Draw every name in ``names_`` (in order) from its prior around ``values``."""
-    out = {}
-    for n in names_:
-        pr = _prior_for(n, priors)
-        if pr is None:
-            raise KeyError(f"no prior covers parameter {n!r}; add one to cohort.PRIORS")
-        z = rng.standard_normal()          # always drawn, so adding a prior keeps the other draws
-        v = values[n]
-        if pr.kind == "lognormal":
-            v = v * math.exp(pr.sd * z)
-        elif pr.kind == "normal":
-            v = v + pr.sd * z
-        out[n] = v
-    return out
-
-
-def device_names() -> list[str]:
-    """Flat names of the device's parameters (shared by all participants of a cohort)."""
-    return list(_split_names()[0])
-
-
-def participant_names() -> list[str]:
-    """Flat names of a participant's parameters."""
-    return list(_split_names()[1])
-
-
-@functools.lru_cache(maxsize=1)
-def _split_names() -> tuple[tuple[str, ...], tuple[str, ...]]:
-    from coexos_id.model import params
-    prefixes = tuple(f"{f.name}." for f in dataclasses.fields(params.DeviceParams))
-    flat = params.flat_names()
-    return tuple(n for n in flat if n.startswith(prefixes)), tuple(n for n in flat if not n.startswith(prefixes))
-
-
-def _clip_to_bounds(flat: dict[str, float]) -> dict[str, float]:
-    lo_hi = {n: datasets._param_range(n) for n in flat}   # noqa: SLF001 -- the bounds' one reader
-    return {n: float(min(max(v, lo_hi[n][0]), lo_hi[n][1])) for n, v in flat.items()}
-
-
-def draw_device(rng: np.random.Generator) -> dict[str, float]:
-    """True device parameters {flat name: value} for one cohort."""
-    from coexos_id.model import params
-    base = params.to_flat(params.default_params())
-    return _clip_to_bounds(_perturb(base, device_names(), DEVICE_PRIORS, rng))
-
-
-@dataclasses.dataclass(frozen=True)
-class DrawnParticipant:
-    id: str
-    sex: str
-    side: str
-    height_m: float                 # true
-    weight_kg: float                # true
-    parameters: dict[str, float]    # true participant parameters (flat names)
-    info: datasets.ParticipantInfo  # what the lab measured (manifest)
-
-
-def draw_participant(rng: np.random.Generator, pid: str, cfg: CohortConfig) -> DrawnParticipant:
-    """One participant: anthropometrics, true parameters and the measured values. Pure given ``rng``."""
-    from coexos_id.model import params
-    sex = "female" if rng.uniform() < cfg.female_fraction else "male"
-    h_mean = HEIGHT_MEAN_M * (FEMALE_HEIGHT_RATIO if sex == "female" else 1.0)
-    height = float(np.clip(rng.normal(h_mean, HEIGHT_SD_M), *HEIGHT_RANGE_M))
-    bmi = BMI_MEDIAN * math.exp(BMI_LOG_SD * rng.standard_normal())
-    weight = float(bmi * height ** 2)
-    l0 = 0.18 * height / REFERENCE_HEIGHT_M            # paper: l0 = 180 mm at the mean stature
-    base = params.to_flat(params.default_params(height, weight, sex, l0))
-    tissue_scale = {c: math.exp(TISSUE_SCALE_SD * rng.standard_normal()) for c in names.CUFFS}
-    for n in base:
-        m = re.match(r"^tissue\.(\w+)\.hysteresis_", n)
-        if m:
-            base[n] *= tissue_scale[m.group(1)]
-    true = _perturb(base, participant_names(), PARTICIPANT_PRIORS, rng)
-    # the forearm strap sits at a fraction of the forearm: keep it on the drawn forearm
-    true["geometry.forearm_strap_m"] += true["arm.forearm_length_m"] - base["arm.forearm_length_m"]
-    true = _clip_to_bounds(true)
-    me = cfg.measurement
-    meas = lambda v, sd, nd: round(float(v + (rng.normal(0.0, sd) if sd > 0 else 0.0)), nd)
-    info = datasets.ParticipantInfo(
-        id=pid, side=cfg.side, sex=sex, height_m=meas(height, me.height_sd_m, 3),
-        weight_kg=meas(weight, me.weight_sd_kg, 1), l0_m=meas(true["shoulder.l0_m"], me.l0_sd_m, 3),
-        upper_arm_length_m=meas(true["arm.upper_arm_length_m"], me.length_sd_m, 3),
-        forearm_length_m=meas(true["arm.forearm_length_m"], me.length_sd_m, 3),
-        hand_length_m=meas(true["arm.hand_length_m"], me.length_sd_m, 3),
-        d0_m=meas(true["geometry.d0_m"], me.setup_sd_m, 3),
-        upper_arm_strap_m=meas(true["geometry.upper_arm_strap_m"], me.setup_sd_m, 3),
-        forearm_strap_m=meas(true["geometry.forearm_strap_m"], me.setup_sd_m, 3))
-    return DrawnParticipant(pid, sex, cfg.side, height, weight, true, info)
-
-
-def participant_id(k: int) -> str:
-    return f"P{k + 1:02d}"
 
 
 # ---------------------------------------------------------------------------
@@ -390,25 +221,25 @@ def simulate_cohort(cfg: CohortConfig, out: str | os.PathLike, *, overwrite: boo
     if existing and not overwrite:
         raise FileExistsError(f"{', '.join(map(str, existing))} exist(s); pass --overwrite to replace")
     t_start = time.perf_counter()
-    device = draw_device(_rng(cfg.seed, 0))
-    members = [draw_participant(_rng(cfg.seed, 1, k, 0), participant_id(k), cfg) for k in range(cfg.participants)]
+    device = draw_device(rng_for(cfg.seed, 0))
+    members = [draw_participant(rng_for(cfg.seed, 1, k, 0), participant_id(k), cfg) for k in range(cfg.participants)]
     index = {m.id: k for k, m in enumerate(members)}
     specs = [(plan, cfg.spec(plan)) for plan in cfg.protocol]
     mode = _batch_mode(batch)
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=".cohort-"))
-    done: dict[tuple[int, int], tuple[datasets.TrialInfo, dict]] = {}
+    done: dict[tuple[int, int], tuple[TrialInfo, dict]] = {}
 
     def emit(m: DrawnParticipant, j: int, sim, traj) -> None:
         k = index[m.id]
         plan, spec = specs[j]
         tid = f"{m.id}_{plan.suffix}"
-        meas = _measure(sim, traj, cfg, _rng(cfg.seed, 1, k, 1 + j))
-        info = datasets.TrialInfo(
+        meas = _measure(sim, traj, cfg, rng_for(cfg.seed, 1, k, 1 + j))
+        info = TrialInfo(
             id=tid, participant=m.id, experiment=spec.experiment, plane_deg=spec.plane_deg,
             elbow_deg=spec.elbow_deg, locked=spec.locked, strapped=spec.strapped,
             sample_rate_hz=cfg.sample_rate_hz, file=f"trials/{tid}.parquet",
-            protocol=_frozen_dict({f: getattr(spec, f) for f in datasets.PROTOCOL_FIELDS}),
+            protocol=_frozen_dict({f: getattr(spec, f) for f in PROTOCOL_FIELDS}),
             streams=types.MappingProxyType(_streams()))
         trialio.write_trial(tmp / DATASET_DIR / info.file, _columns(meas), _file_meta(info, m, spec, cfg))
         done[(k, j)] = (info, {
@@ -424,12 +255,12 @@ def simulate_cohort(cfg: CohortConfig, out: str | os.PathLike, *, overwrite: boo
         order = sorted(done)                      # participant, then protocol order
         trials = tuple(done[key][0] for key in order)
         truth_trials = {done[key][0].id: done[key][1] for key in order}
-        manifest = datasets.Manifest(tuple(m.info for m in members), trials, cfg.name,
+        manifest = Manifest(tuple(m.info for m in members), trials, cfg.name,
                                      f"made by `{SOURCE} --participants {cfg.participants} --seed {cfg.seed}`; "
                                      f"true parameters in ../{TRUTH}")
-        datasets.write_manifest(tmp / DATASET_DIR, manifest)
+        write_manifest(tmp / DATASET_DIR, manifest)
         _write_truth(tmp / TRUTH, cfg, device, members, truth_trials)
-        problems = datasets.validate(tmp / DATASET_DIR)
+        problems = validate(tmp / DATASET_DIR)
         if problems:
             raise RuntimeError("the generated dataset does not validate (a bug; please report):\n  "
                                + "\n  ".join(map(str, problems[:20])))
@@ -452,11 +283,11 @@ def stream_columns() -> dict[str, tuple[str, ...]]:
             sensors.TORQUE: trialio.TORQUES, sensors.DRAW_WIRE: trialio.DISPLACEMENTS}
 
 
-def _streams() -> dict[str, datasets.StreamInfo]:
+def _streams() -> dict[str, StreamInfo]:
     """Streams of a simulated trial.  Their delays are not estimated: a simulated trial has no sync
     channel, and the motion-model estimate is not reliable (datasets/README.md, "Time alignment");
     the true delays are in truth.json."""
-    return {s: datasets.StreamInfo(cols) for s, cols in stream_columns().items()}
+    return {s: StreamInfo(cols) for s, cols in stream_columns().items()}
 
 
 def _measure(sim, traj, cfg: CohortConfig, rng: np.random.Generator) -> sensors.Measurement:
@@ -477,7 +308,7 @@ def _columns(m: sensors.Measurement) -> dict[str, np.ndarray]:
     return cols
 
 
-def _file_meta(info: datasets.TrialInfo, m: DrawnParticipant, spec: protocol.TrialSpec, cfg: CohortConfig) -> dict:
+def _file_meta(info: TrialInfo, m: DrawnParticipant, spec: protocol.TrialSpec, cfg: CohortConfig) -> dict:
     return {"trial": info.id, "participant": m.id, "experiment": spec.experiment, "plane_deg": spec.plane_deg,
             "elbow_deg": spec.elbow_deg, "locked": list(spec.locked), "strapped": list(spec.strapped),
             "sample_rate_hz": cfg.sample_rate_hz, "side": m.side, "protocol": dataclasses.asdict(spec),
@@ -490,13 +321,12 @@ def _entries(flat: dict[str, float]) -> dict:
 
 
 def _write_truth(path: Path, cfg: CohortConfig, device, members, trials) -> None:
-    from coexos_id.model import params
     doc = {"format": TRUTH_FORMAT, "version": TRUTH_VERSION, "source": SOURCE, "generator": cfg.describe(),
            "device": {"parameters": _entries(device)},
            "participants": {m.id: {"sex": m.sex, "side": m.side, "height_m": m.height_m, "weight_kg": m.weight_kg,
                                    "parameters": _entries(m.parameters)} for m in members},
            "trials": trials}
-    params.write_json_atomic(path, doc)
+    fileio.write_json_atomic(path, doc)
 
 
 def load_truth(path: str | os.PathLike) -> dict:
@@ -504,7 +334,7 @@ def load_truth(path: str | os.PathLike) -> dict:
 
     Every participant's set is checked like a parameter file (names, units, bounds).
     """
-    from coexos_id.model import params
+    from coexos_id.model import paramfile, params
     path = Path(path)
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
@@ -517,7 +347,7 @@ def load_truth(path: str | os.PathLike) -> dict:
     try:
         dev = doc["device"]["parameters"]
         parts = doc["participants"]
-        return {pid: params.parse_parameters({**dev, **entry["parameters"]}, f"{path} [{pid}]")
+        return {pid: paramfile.parse_parameters({**dev, **entry["parameters"]}, f"{path} [{pid}]")
                 for pid, entry in parts.items()}
     except (KeyError, TypeError):
         raise params.ParameterError(f'{path}: expected "device": {{"parameters": ...}} and '

@@ -9,11 +9,11 @@ time (Fig. 17 shows T2).
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from coexos_id import fileio
 from coexos_id.data import trialio
 from coexos_id.model import names
 
@@ -68,15 +68,8 @@ def plot_trial(columns: dict[str, np.ndarray], meta: dict, out: str | os.PathLik
             f"elbow {meta.get('elbow_deg', '?')} deg, locked {meta.get('locked', '?')}, "
             f"strapped {meta.get('strapped', '?')}")
     fig.suptitle(f"{head}\n{cond}" if head else cond, fontsize=10)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110, metadata={"Software": None})
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        fileio.write_atomic(out, lambda tmp: fig.savefig(tmp, dpi=110, metadata={"Software": None}), suffix=".png")
     finally:
         plt.close(fig)
     return out

@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from coexos_id import fileio
 from coexos_id.model import names
 
 FORMAT = "coexos-id/trial"
@@ -67,17 +67,7 @@ def write_trial(path: str | os.PathLike, columns: dict[str, np.ndarray], meta: d
     table = pa.table({c: pa.array(np.asarray(columns[c], dtype=np.float64)) for c in order})
     doc = {"format": FORMAT, "version": FORMAT_VERSION, **meta}
     table = table.replace_schema_metadata({META_KEY: json.dumps(doc).encode()})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        pq.write_table(table, tmp, compression="zstd")
-        from coexos_id.model.params import _umask_mode
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    fileio.write_atomic(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
     return path
 
 

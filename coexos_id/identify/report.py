@@ -13,11 +13,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from coexos_id.identify import residuals as F  # noqa: E402
-from coexos_id.model import params as P  # noqa: E402
+from coexos_id.identify.residuals import CHANNELS_D, CHANNELS_T, unit_of
 
 
 def simulated_channels(result, cfg):
@@ -27,8 +26,8 @@ def simulated_channels(result, cfg):
         c = tr.columns
         t = np.asarray(c["time_s"]) - c["time_s"][0]
         m = t.size
-        d_meas = np.stack([c[n] for n in F.CHANNELS_D], axis=1)
-        t_meas = np.stack([c[n] for n in F.CHANNELS_T], axis=1)
+        d_meas = np.stack([c[n] for n in CHANNELS_D], axis=1)
+        t_meas = np.stack([c[n] for n in CHANNELS_T], axis=1)
         r = result.residuals_by_trial[k]
         M = r.size // 8
         rd = r[: M * 3].reshape(M, 3)[:m] * cfg.displacement_noise_m
@@ -38,8 +37,19 @@ def simulated_channels(result, cfg):
 
 
 def write_report(result, cfg, out_dir: Path) -> Path:
+    """``out_dir/report.html`` and its PNGs: every trial's channels and loops, the trace, the correlations."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    figs = _trial_figures(result, cfg, out_dir)
+    _trace_figure(result, out_dir)
+    _correlation_figure(result, out_dir)
+    path = out_dir / "report.html"
+    path.write_text(_page(result, figs))
+    return path
+
+
+def _trial_figures(result, cfg, out_dir: Path) -> list:
+    """Per trial: measured vs simulated channels, and d3 against elevation with the residual histograms."""
     figs = []
     for k, (tr, (t, dm, ds, tm, ts)) in enumerate(zip(result.trials, simulated_channels(result, cfg))):
         fig, ax = plt.subplots(4, 2, figsize=(11, 9), sharex=True)
@@ -78,7 +88,10 @@ def write_report(result, cfg, out_dir: Path) -> Path:
         fig.savefig(out_dir / loop, dpi=90)
         plt.close(fig)
         figs.append((tr, name, loop))
+    return figs
 
+
+def _trace_figure(result, out_dir: Path) -> None:
     fig, a = plt.subplots(figsize=(5, 3.5))
     a.semilogy(result.cost_history, "o-")
     a.set_xlabel("iteration")
@@ -88,6 +101,8 @@ def write_report(result, cfg, out_dir: Path) -> Path:
     fig.savefig(out_dir / "trace.png", dpi=90)
     plt.close(fig)
 
+
+def _correlation_figure(result, out_dir: Path) -> None:
     labels = result.layout.labels()
     fig, a = plt.subplots(figsize=(8, 7))
     im = a.imshow(result.correlation, vmin=-1, vmax=1, cmap="RdBu_r")
@@ -102,9 +117,12 @@ def write_report(result, cfg, out_dir: Path) -> Path:
     fig.savefig(out_dir / "correlation.png", dpi=90)
     plt.close(fig)
 
+
+def _page(result, figs) -> str:
+    """The report's HTML: the summary, the parameter table, the weak directions, the figures."""
     rows = []
-    for lab, x, lo, hi in zip(labels, result.x, *result.ci95):
-        unit = "s" if lab.split("/")[-1] in F.OFFSET_NAMES else P.unit_of(lab)
+    for lab, x, lo, hi in zip(result.layout.labels(), result.x, *result.ci95):
+        unit = unit_of(lab.split("/")[-1])
         rows.append(f"<tr><td>{html.escape(lab)}</td><td>{x:.6g}</td><td>[{lo:.4g}, {hi:.4g}]</td>"
                     f"<td>{html.escape(unit)}</td></tr>")
     weak = "".join(
@@ -135,6 +153,4 @@ wall time {result.wall_time_s:.1f} s.</p>
 <img src="correlation.png"><img src="trace.png">
 <h2>Trials</h2>{trials_html}
 </body></html>"""
-    path = out_dir / "report.html"
-    path.write_text(page)
-    return path
+    return page

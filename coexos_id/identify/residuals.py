@@ -1,7 +1,7 @@
-"""The maths of identification: residuals, exact forward-mode Jacobians, Levenberg-Marquardt steps.
+"""The fit's objective: per-trial residuals, bound transforms, Jacobians (exact or central differences).
 
-Pure functions only; the loop, progress, checkpoints and files are in
-``fitting.py``.
+Pure functions only; the optimisers are in ``optimize.py``, the intervals in ``uncertainty.py``,
+the loop's driver (progress, checkpoints, files) in ``run.py``.
 
 Problem layout
 --------------
@@ -11,8 +11,8 @@ participant P]``: device parameters are shared by the cohort, tissue and
 shoulder parameters (and the channel time offsets) belong to one participant.
 Each trial sees ``[device | its participant | its own delays]``
 (``FitLayout.trial_columns``), so its Jacobian has few columns, computed
-exactly by forward-mode AD; the cohort's normal equations are assembled from
-those blocks.
+exactly by forward-mode AD or by central differences; the cohort's normal
+equations are assembled from those blocks.
 
 Residuals of a trial: simulated minus measured d1-d3 [m] and T1-T5 [N*m],
 each divided by its noise level, at the measured sample times shifted by the
@@ -21,10 +21,6 @@ a channel that lags by ``tau`` shows at time ``t`` what happened at ``t - tau``.
 The drives follow the measured angles plus the feed-forward of their PD loop's
 tracking error (:func:`drive_feedforward_basis`), so that the simulated joints do
 not lag the measured ones.
-
-Uncertainty: :func:`covariance` (``s^2 (J^T J)^-1``, white residuals) and
-:func:`covariance_hac` (Newey-West sandwich over time, for residuals that are
-smooth in time); fit/README.md, "Uncertainty", says why the second is the default.
 """
 
 from __future__ import annotations
@@ -35,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coexos_id.model import params as P
+from coexos_id.identify.config import JACOBIAN_MODES
+from coexos_id.model import params, units
 from coexos_id.physics.forces import Condition, SimConfig
 from coexos_id.physics.sim import Simulator
 from coexos_id.pytree import frozen_pytree
@@ -57,7 +54,7 @@ class TrialData:
     t2_meas: jax.Array        # (M, 5) torques [N*m]
     d_weight: jax.Array       # (M, 3) 1/sigma, 0 where absent or padded
     t_weight: jax.Array       # (M, 5)
-    base: P.Params            # the trial's participant's fixed parameters (anthropometrics, set-up)
+    base: params.Params            # the trial's participant's fixed parameters (anthropometrics, set-up)
     ff_e: jax.Array | None = None    # (4, T_sim, 5) drive feed-forward basis (see ``drive_feedforward_basis``)
     ff_ed: jax.Array | None = None   # (4, T_sim, 5) its time derivative
 
@@ -115,10 +112,15 @@ def bounds(names) -> tuple[np.ndarray, np.ndarray]:
             lo.append(-OFFSET_BOUND_S)
             hi.append(OFFSET_BOUND_S)
         else:
-            (spec,) = P.specs_of([n])
+            (spec,) = params.specs_of([n])
             lo.append(spec.lo)
             hi.append(spec.hi)
     return np.array(lo), np.array(hi)
+
+
+def unit_of(name: str) -> str:
+    """Unit of a fitted flat name, the channel delays included."""
+    return "s" if name in OFFSET_NAMES else units.unit_of(name)
 
 
 def to_physical(u, lo, hi):
@@ -175,7 +177,7 @@ def drive_feedforward_basis(q, qd, qdd, torque_nm, armature_kg_m2, cfg: SimConfi
     return e, ed
 
 
-def drive_reference(trial: TrialData, p: P.Params):
+def drive_reference(trial: TrialData, p: params.Params):
     """Reference of the simulated drives: measured angles plus the feed-forward tracking error. Traceable."""
     if trial.ff_e is None:
         return trial.q_ref, trial.qd_ref
@@ -198,7 +200,7 @@ class TrialPrelude:
     def physical(self, u, trial: TrialData):
         """Unconstrained unknowns of a trial -> (physical values, the trial's Params)."""
         x = to_physical(u, self.lo, self.hi)
-        return x, P.with_values(trial.base, self.model_names, x[self.model_pos])
+        return x, params.with_values(trial.base, self.model_names, x[self.model_pos])
 
     def offsets(self, x):
         """(draw-wire delay, torque delay) [s] of a trial's physical values (0 where not fitted)."""
@@ -237,9 +239,6 @@ def make_trial_residual(sim: Simulator, layout: FitLayout, cfg: SimConfig):
         return pre.measurement_residual(x, trial, traj.time_s, traj.qpos, traj.torque_sensor_nm)
 
     return residual
-
-
-JACOBIAN_MODES = ("auto", "vmap", "loop", "fd")
 
 
 def resolve_jacobian_mode(mode: str) -> str:
@@ -351,7 +350,7 @@ def central_differences(residuals, U, trials, step: float) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True)
-class Prior:
+class GaussianPrior:
     """Gaussian prior on physical values: ``(x - mean) / std`` rows appended to the residual."""
     mean: np.ndarray      # (n,) over the global u layout; NaN = no prior
     std: np.ndarray
@@ -377,154 +376,3 @@ def assemble(layout: FitLayout, r_trials: np.ndarray, J_trials: np.ndarray | Non
     for i in range(n_t):
         J[i * R:(i + 1) * R, layout.trial_columns(i)] = J_trials[i]
     return r, J
-
-
-def lm_step(J: np.ndarray, r: np.ndarray, lam: float) -> np.ndarray:
-    """Levenberg-Marquardt step with Marquardt's diagonal scaling: (J^T J + lam diag(J^T J)) du = -J^T r."""
-    JtJ = J.T @ J
-    g = J.T @ r
-    d = np.maximum(np.diag(JtJ), 1e-12 * max(np.max(np.diag(JtJ)), 1e-300))
-    A = JtJ + lam * np.diag(d)
-    try:
-        return -np.linalg.solve(A, g)
-    except np.linalg.LinAlgError:
-        return -np.linalg.lstsq(A, g, rcond=None)[0]
-
-
-def covariance(J: np.ndarray, r: np.ndarray, n_params: int) -> tuple[np.ndarray, float]:
-    """Covariance of ``u`` from the Gauss-Newton Hessian, scaled by the residual variance."""
-    dof = max(r.size - n_params, 1)
-    s2 = float(r @ r) / dof
-    JtJ = J.T @ J
-    try:
-        cov = np.linalg.inv(JtJ)
-    except np.linalg.LinAlgError:
-        cov = np.linalg.pinv(JtJ)
-    return cov * s2, s2
-
-
-def consider_covariance(J: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """What the uncertainty of parameters held fixed adds to the covariance of ``u`` (consider covariance).
-
-    ``J`` (R, n): the weighted residuals' Jacobian with respect to the unknowns; ``C`` (R, m): with
-    respect to the parameters held fixed ("considered"), each column scaled by that parameter's
-    standard deviation.  To first order a fixed value off by one standard deviation moves the
-    least-squares estimate by ``G = -(J^T J)^-1 J^T C``; independent errors add ``G G^T``.
-    Returns ``(G G^T, G)``.
-    """
-    H = J.T @ J
-    try:
-        G = -np.linalg.solve(H, J.T @ C)
-    except np.linalg.LinAlgError:
-        G = -np.linalg.pinv(H) @ (J.T @ C)
-    return G @ G.T, G
-
-
-def time_scores(J: np.ndarray, r: np.ndarray, n_trials: int, m: int) -> np.ndarray:
-    """Per-sample contributions ``J_t^T r_t`` to the gradient, (n_trials, m, n).
-
-    Rows are laid out as :func:`make_trial_residual` writes them, trial after
-    trial: ``m`` samples x 3 displacements, then ``m`` x 5 torques; rows after
-    the trials' (prior rows) are ignored here.  The channels of one sample are
-    summed, so correlations between channels at equal times are kept.
-    """
-    R = 8 * m
-    g = J[: n_trials * R].reshape(n_trials, R, -1) * r[: n_trials * R].reshape(n_trials, R, 1)
-    return (g[:, : 3 * m].reshape(n_trials, m, 3, -1).sum(2)
-            + g[:, 3 * m:].reshape(n_trials, m, 5, -1).sum(2))
-
-
-def hac_bandwidth(scores: np.ndarray, max_lag: int | None = None) -> int:
-    """Bartlett-kernel bandwidth from an AR(1) fit of each score series (Andrews 1991, eq. 6.4).
-
-    ``scores``: (n_trials, m, n).  Residuals of a simulation model that misses
-    something are smooth in time (lag-1 autocorrelation 0.9-0.99 seen in the
-    recovery tests), so the fixed rule-of-thumb lag ``4 (m/100)^(2/9)`` would
-    undercount them badly; the plug-in rule grows with the autocorrelation.
-    """
-    n_t, m, n = scores.shape
-    max_lag = max_lag or max(1, m // 2)
-    num = den = 0.0
-    for j in range(n):
-        x, y = scores[:, 1:, j].ravel(), scores[:, :-1, j].ravel()
-        yy = float(y @ y)
-        if yy <= 0:
-            continue
-        rho = float(np.clip((x @ y) / yy, -0.99, 0.99))
-        s2 = float(np.mean((x - rho * y) ** 2))
-        num += 4 * rho**2 * s2**2 / ((1 - rho) ** 6 * (1 + rho) ** 2)
-        den += s2**2 / (1 - rho) ** 4
-    if den <= 0:
-        return 0
-    alpha = num / den
-    return int(min(max_lag, np.floor(1.1447 * (alpha * m) ** (1.0 / 3.0))))
-
-
-def covariance_hac(J: np.ndarray, r: np.ndarray, n_trials: int, m: int, bandwidth: int | None = None,
-                   ) -> tuple[np.ndarray, dict]:
-    """Sandwich covariance of ``u`` robust to residuals correlated in time (Newey-West, Bartlett kernel).
-
-    ``cov = H^-1 Omega H^-1`` with ``H = J^T J`` and ``Omega`` the long-run
-    variance of the per-sample scores (:func:`time_scores`), summed over trials
-    (trials are independent recordings).  Prior rows (after the trials') count
-    with their nominal variance ``J_p^T J_p``.  With white residuals of the
-    assumed noise level this equals :func:`covariance`; with smooth residuals
-    (model error, unmodelled delays, resampling) it is wider by the factor the
-    autocorrelation calls for.  It is never narrower than :func:`covariance`: a
-    sandwich below the model-based variance is the estimator's own sampling error
-    (large where a parameter's scores sit in a few samples), not information --
-    each standard deviation is floored at
-    Gauss-Newton's, the correlations are the sandwich's.  Returns ``(cov, info)``;
-    ``info`` has the bandwidth and the sandwich's standard-deviation inflation
-    against :func:`covariance` per parameter, before the floor.
-    """
-    n = J.shape[1]
-    S = time_scores(J, r, n_trials, m)
-    L = hac_bandwidth(S) if bandwidth is None else int(bandwidth)
-    omega = np.einsum("tki,tkj->ij", S, S)
-    for lag in range(1, min(L, m - 1) + 1):
-        w = 1.0 - lag / (L + 1.0)
-        G = np.einsum("tki,tkj->ij", S[:, lag:], S[:, :-lag])
-        omega += w * (G + G.T)
-    Jp = J[n_trials * 8 * m:]
-    omega += Jp.T @ Jp
-    H = J.T @ J
-    try:
-        Hi = np.linalg.inv(H)
-    except np.linalg.LinAlgError:
-        Hi = np.linalg.pinv(H)
-    cov = Hi @ omega @ Hi
-    cov = 0.5 * (cov + cov.T)
-    gn, _ = covariance(J, r, n)
-    infl = np.sqrt(np.diag(cov) / np.maximum(np.diag(gn), 1e-300))
-    floor = np.maximum(infl, 1.0) / np.maximum(infl, 1e-150)
-    cov = cov * np.outer(floor, floor)
-    return cov, {"bandwidth": L, "sd_inflation": infl}
-
-
-def confidence_intervals(u: np.ndarray, cov: np.ndarray, lo: np.ndarray, hi: np.ndarray, z: float = 1.959964):
-    """95 % intervals in physical units: the unconstrained interval mapped through the monotone transform."""
-    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    lo_x = np.asarray(to_physical(u - z * sd, lo, hi))
-    hi_x = np.asarray(to_physical(u + z * sd, lo, hi))
-    return lo_x, hi_x
-
-
-def identifiability(J: np.ndarray, labels: list[str], x: np.ndarray, rel_tol: float = 1e-3, top: int = 3):
-    """Fisher-information SVD in relative units: weak directions and the parameters that make them.
-
-    Columns are scaled by the parameter values (``d r / d log x``) so that the
-    singular values compare relative changes.  Returns a list of dicts
-    ``{"singular_value", "relative", "combination": [(label, weight), ...]}`` for
-    every direction whose singular value is below ``rel_tol`` of the largest.
-    """
-    scale = np.where(np.abs(x) > 0, np.abs(x), 1.0)
-    Js = J * scale[None, :]
-    _, s, vt = np.linalg.svd(Js, full_matrices=False)
-    out = []
-    for k in np.flatnonzero(s < rel_tol * s[0]):
-        v = vt[k]
-        order = np.argsort(-np.abs(v))[:top]
-        out.append({"singular_value": float(s[k]), "relative": float(s[k] / s[0]),
-                    "combination": [(labels[i], float(v[i])) for i in order]})
-    return s, out

@@ -212,7 +212,8 @@ def field_updates(p: Params, sex: str = "male") -> list[tuple[str, str, jnp.ndar
     return up
 
 
-def _index(m: mujoco.MjModel, field: str, name: str) -> int:
+def element_index(m: mujoco.MjModel, field: str, name: str) -> int:
+    """Row of the model array ``field`` (``body_*``, ``site_*`` or a dof field) for the element ``name``."""
     if field.startswith("body_"):
         return m.body(name).id
     if field.startswith("site_"):
@@ -228,7 +229,7 @@ def apply(mx: mjx.Model, mj: mujoco.MjModel, p: Params, sex: str = "male") -> mj
     ups = field_updates(p, sex)
     fields: dict[str, jnp.ndarray] = {}
     for field, name, value in ups:
-        i = _index(mj, field, name)
+        i = element_index(mj, field, name)
         arr = fields.get(field, getattr(mx, field))
         fields[field] = arr.at[i].set(jnp.asarray(value, dtype=arr.dtype))
     return mx.replace(**fields)
@@ -236,9 +237,13 @@ def apply(mx: mjx.Model, mj: mujoco.MjModel, p: Params, sex: str = "male") -> mj
 
 def apply_numpy(mj: mujoco.MjModel, p: Params, sex: str = "male") -> mujoco.MjModel:
     """The same updates on a copy of a C ``MjModel`` (for the C reference simulation and Pinocchio)."""
-    m = copy.deepcopy(mj)
+    return write_numpy(copy.deepcopy(mj), p, sex)
+
+
+def write_numpy(m: mujoco.MjModel, p: Params, sex: str = "male") -> mujoco.MjModel:
+    """The same updates written into the C ``MjModel`` ``m`` in place (no recompilation); returns ``m``."""
     for field, name, value in field_updates(p, sex):
-        getattr(m, field)[_index(m, field, name)] = np.asarray(value)
+        getattr(m, field)[element_index(m, field, name)] = np.asarray(value)
     return m
 
 

@@ -1,8 +1,10 @@
 """Paper kinematics: GH centre and passive-joint displacements (Zhang et al. 2018, Eqs. 5-8).
 
-All functions are pure ``jax.numpy`` and accept scalars or arrays; angles in
-degrees and lengths in millimetres here only, because that is how the paper
-states the regressions.  Everything else in the package is SI.
+All functions are pure array maths and accept scalars or arrays: ``jax.numpy`` by default, or
+the array namespace ``xp`` given (``numpy`` for the controller, which imports no JAX; this module
+imports JAX only when a function is called without ``xp``).  Angles in degrees and lengths in
+millimetres here only, because that is how the paper states the regressions.  Everything else in
+the package is SI.
 
 Readings of the printed equations
 ---------------------------------
@@ -30,8 +32,6 @@ Readings of the printed equations
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-
 L0_MM = 180.0     # mean initial |SG| of the paper's 20 participants (§3.1)
 D0_MM = 30.0      # Table 4: R2 placed d0 above the GH at phi = 0
 L2_MM = 150.0     # Table 4: GH centre to the passive rotation on the upper arm
@@ -42,45 +42,57 @@ READING_SIGN_CORRECTED = "sign-corrected"
 READINGS = (READING_LITERAL, READING_SIGN_CORRECTED)
 
 
-def l_sg_mm(phi_deg, l0_mm=L0_MM):
+def _namespace(xp):
+    """``xp``, or ``jax.numpy`` when none is given."""
+    if xp is None:
+        import jax.numpy as jnp
+        return jnp
+    return xp
+
+
+def l_sg_mm(phi_deg, l0_mm=L0_MM, xp=None):
     """Length of the vector SG [mm] (Eq. 5, quadratic reading)."""
-    phi = jnp.asarray(phi_deg)
+    phi = _namespace(xp).asarray(phi_deg)
     return (-1.6e-5 * phi**2 + 3e-4 * phi + 1.0) * l0_mm
 
 
-def elevation_inclination_deg(phi_deg):
+def elevation_inclination_deg(phi_deg, xp=None):
     """phi_ed: elevation/depression inclination of SG [deg] (Eq. 5)."""
-    phi = jnp.asarray(phi_deg)
-    return jnp.where(phi < 0.0, -0.3 * phi, jnp.where(phi <= 30.0, 0.0, 0.36 * phi - 10.8))
+    xp = _namespace(xp)
+    phi = xp.asarray(phi_deg)
+    return xp.where(phi < 0.0, -0.3 * phi, xp.where(phi <= 30.0, 0.0, 0.36 * phi - 10.8))
 
 
-def protraction_inclination_deg(phi_deg):
+def protraction_inclination_deg(phi_deg, xp=None):
     """phi_pr: protraction/retraction inclination of SG [deg] (Eq. 5)."""
-    phi = jnp.asarray(phi_deg)
-    return jnp.where(phi < 0.0, 0.35 * phi, jnp.where(phi <= 70.0, 0.0, -0.22 * phi + 15.4))
+    xp = _namespace(xp)
+    phi = xp.asarray(phi_deg)
+    return xp.where(phi < 0.0, 0.35 * phi, xp.where(phi <= 70.0, 0.0, -0.22 * phi + 15.4))
 
 
-def gh_centre_mm(phi_deg, l0_mm=L0_MM):
+def gh_centre_mm(phi_deg, l0_mm=L0_MM, xp=None):
     """GH centre (x0, y0, z0) [mm] in the thorax frame {0} (Eq. 5).
 
     x0 lateral, y0 anterior, z0 up; origin on the midline.  Returns a tuple of
     arrays shaped like ``phi_deg``.
     """
-    l_sg = l_sg_mm(phi_deg, l0_mm)
-    ed = jnp.radians(elevation_inclination_deg(phi_deg))
-    pr = jnp.radians(protraction_inclination_deg(phi_deg))
-    return (l_sg * jnp.cos(ed) * jnp.cos(pr),
-            l_sg * jnp.cos(ed) * jnp.sin(pr),
-            l_sg * jnp.sin(ed))
+    xp = _namespace(xp)
+    l_sg = l_sg_mm(phi_deg, l0_mm, xp)
+    ed = xp.radians(elevation_inclination_deg(phi_deg, xp))
+    pr = xp.radians(protraction_inclination_deg(phi_deg, xp))
+    return (l_sg * xp.cos(ed) * xp.cos(pr),
+            l_sg * xp.cos(ed) * xp.sin(pr),
+            l_sg * xp.sin(ed))
 
 
-def gh_displacement_m(phi_rad, l0_m):
-    """GH displacement from its phi = 0 position [m], SI wrapper used by the physics.
+def gh_displacement_m(phi_rad, l0_m, xp=None):
+    """GH displacement from its phi = 0 position [m], SI wrapper used by the physics and the controller.
 
     ``phi_rad``: humeral elevation [rad]; returns an array (..., 3).
     """
-    x, y, z = gh_centre_mm(jnp.degrees(phi_rad), l0_m * 1e3)
-    return jnp.stack([x * 1e-3 - l0_m, y * 1e-3, z * 1e-3], axis=-1)
+    xp = _namespace(xp)
+    x, y, z = gh_centre_mm(xp.degrees(phi_rad), l0_m * 1e3, xp)
+    return xp.stack([x * 1e-3 - l0_m, y * 1e-3, z * 1e-3], axis=-1)
 
 
 def passive_d12_mm(phi_deg, l0_mm=L0_MM, phi0_deg=PHI0_DEG):
@@ -108,9 +120,10 @@ def ground_link_mm(phi_deg, l0_mm=L0_MM, d0_mm=D0_MM, reading=READING_SIGN_CORRE
 
 def l3_mm(phi_deg, l0_mm=L0_MM, d0_mm=D0_MM, l2_mm=L2_MM, reading=READING_SIGN_CORRECTED):
     """l3 = |o2 o_R| [mm] (Eq. 7)."""
+    xp = _namespace(None)
     l1 = ground_link_mm(phi_deg, l0_mm, d0_mm, reading)
-    phi = jnp.radians(jnp.asarray(phi_deg))
-    return l1 * jnp.cos(phi) + jnp.sqrt(l2_mm**2 - (l1 * jnp.sin(phi)) ** 2)
+    phi = xp.radians(xp.asarray(phi_deg))
+    return l1 * xp.cos(phi) + xp.sqrt(l2_mm**2 - (l1 * xp.sin(phi)) ** 2)
 
 
 def passive_d3_mm(phi_deg, l0_mm=L0_MM, d0_mm=D0_MM, l2_mm=L2_MM, phi0_deg=PHI0_DEG,
@@ -123,7 +136,7 @@ def passive_d3_mm(phi_deg, l0_mm=L0_MM, d0_mm=D0_MM, l2_mm=L2_MM, phi0_deg=PHI0_
 def kinematics_table(phi_deg, l0_mm=L0_MM, d0_mm=D0_MM, l2_mm=L2_MM, phi0_deg=PHI0_DEG,
                      reading=READING_SIGN_CORRECTED):
     """Columns of ``coexos-id kinematics``: dict name -> array [deg or mm]."""
-    phi = jnp.asarray(phi_deg, dtype=float)
+    phi = _namespace(None).asarray(phi_deg, dtype=float)
     x0, y0, z0 = gh_centre_mm(phi, l0_mm)
     d1, d2 = passive_d12_mm(phi, l0_mm, phi0_deg)
     d3 = passive_d3_mm(phi, l0_mm, d0_mm, l2_mm, phi0_deg, reading)

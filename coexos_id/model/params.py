@@ -8,21 +8,19 @@ differentiated and sharded.
 
 Three things live here and nowhere else:
 
-* the *bounds* of every quantity (``_SPECS``), used to reject impossible files
-  and to build the unconstrained transforms of the optimiser;
+* the *bounds* of every quantity (``_SPECS``, read through :func:`spec_table`), used to
+  reject impossible files and by the optimiser's transforms (``coexos_id.identify``);
 * the *flat names* (``sliders.P3.stiffness_n_per_m``) used in every JSON file
   the package writes (truth, fit results, sweeps);
 * the *units*, derived from the field-name suffix by :func:`unit_of`.
+
+The parameter file (JSON: ``save``, ``load``) is :mod:`coexos_id.model.paramfile`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
-import tempfile
-from pathlib import Path
 from typing import Any, Iterator
 
 import jax
@@ -36,6 +34,7 @@ from coexos_id.model.anthropometry import (
     arm_segments,
 )
 from coexos_id.model.kinematics import D0_MM, L0_MM, L2_MM
+from coexos_id.model.units import unit_of
 from coexos_id.physics.forcelaws import HYSTERESIS_THRESHOLDS_M
 from coexos_id.pytree import frozen_pytree
 
@@ -137,29 +136,6 @@ class ParticipantParams:
 class Params:
     device: DeviceParams
     participant: ParticipantParams
-
-
-# ---------------------------------------------------------------------------
-# Units, derived from the name suffix.  Longest suffix first.
-_UNIT_SUFFIXES = (
-    ("_nm_s_per_rad", "N*m*s/rad"), ("_nm_per_rad", "N*m/rad"), ("_n_s_per_m", "N*s/m"),
-    ("_n_per_m", "N/m"), ("_kg_m2", "kg*m^2"), ("_nm", "N*m"), ("_kg", "kg"), ("_n", "N"),
-    ("_m", "m"),
-)
-# Units people write by mistake, and how to convert them.
-_UNIT_HINTS = {"N/mm": "multiply by 1000 to get N/m", "mm": "divide by 1000 to get m",
-               "N*s/mm": "multiply by 1000 to get N*s/m", "g": "divide by 1000 to get kg",
-               "N*m/deg": "multiply by 57.2958 to get N*m/rad", "cm": "divide by 100 to get m",
-               "kg*cm^2": "divide by 1e4 to get kg*m^2", "N*mm": "divide by 1000 to get N*m"}
-
-
-def unit_of(name: str) -> str:
-    """SI unit of a field or flat parameter name, from its suffix."""
-    field = name.split(".")[-1]
-    for suffix, unit in _UNIT_SUFFIXES:
-        if field.endswith(suffix):
-            return unit
-    raise KeyError(f"parameter name {name!r} has no unit suffix")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -332,6 +308,11 @@ def specs_of(names_: list[str] | tuple[str, ...], base: Params | None = None) ->
     return [specs[n] for n in names_]
 
 
+def spec_table(p: Params | None = None) -> dict[str, Spec]:
+    """Flat name -> :class:`Spec` (physical bounds and scale) of every scalar, in flat-name order."""
+    return {n: spec for n, _, spec, _ in _flat_entries(default_params() if p is None else p)}
+
+
 def _rebuild(base: Params, arrays: dict[tuple[str, str], np.ndarray]) -> Params:
     groups = dict(_groups(base))
     new_groups = {g: dataclasses.replace(obj, **{f: jnp.asarray(a) for (gp, f), a in arrays.items() if gp == g})
@@ -357,37 +338,6 @@ def check(p: Params, source: str = "parameters") -> None:
                             f"[{spec.lo:g}, {spec.hi:g}] {unit_of(name)}")
     if problems:
         raise ParameterError(f"{source}: " + "; ".join(problems))
-
-
-# ---------------------------------------------------------------------------
-# Unconstrained transforms.  Every quantity has finite bounds, so one scaled
-# sigmoid serves them all; ``scale`` sets how fast it moves near the default.
-
-def _specs_tree(p: Params):
-    """A Params-shaped tree of (lo, hi) arrays."""
-    groups = dict(_groups(p))
-    arrays_lo, arrays_hi = {}, {}
-    for gpath, fields in _SPECS.items():
-        for field, spec in fields.items():
-            shape = np.shape(getattr(groups[gpath], field))
-            arrays_lo[(gpath, field)] = np.full(shape, spec.lo)
-            arrays_hi[(gpath, field)] = np.full(shape, spec.hi)
-    return _rebuild(p, arrays_lo), _rebuild(p, arrays_hi)
-
-
-def to_unconstrained(p: Params) -> Params:
-    """Physical -> unconstrained (logit of the position inside the bounds)."""
-    lo, hi = _specs_tree(p)
-    def f(x, a, b):
-        t = jnp.clip((x - a) / (b - a), 1e-9, 1 - 1e-9)
-        return jnp.log(t) - jnp.log1p(-t)
-    return jax.tree.map(f, p, lo, hi)
-
-
-def from_unconstrained(u: Params, like: Params | None = None) -> Params:
-    """Unconstrained -> physical: ``lo + (hi - lo) * sigmoid(u)``; always inside the bounds."""
-    lo, hi = _specs_tree(u if like is None else like)
-    return jax.tree.map(lambda x, a, b: jnp.clip(a + (b - a) * jax.nn.sigmoid(x), a, b), u, lo, hi)
 
 
 # ---------------------------------------------------------------------------
@@ -445,87 +395,3 @@ _NOT_IDENTIFIED_FIELDS = ("armature_kg_m2",)
 def identified_names(p: Params | None = None) -> list[str]:
     return [n for n in flat_names(p) if n.startswith(IDENTIFIED_PREFIXES)
             and not n.endswith(_NOT_IDENTIFIED_FIELDS)]
-
-
-# ---------------------------------------------------------------------------
-# Files
-
-def save(p: Params, path: str | os.PathLike, *, overwrite: bool = False, extra: dict | None = None) -> Path:
-    """Write ``{"format", "version", "parameters": {name: {"value", "unit"}}}`` atomically."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --overwrite) to replace it")
-    doc = {"format": FORMAT, "version": FORMAT_VERSION,
-           "parameters": {n: {"value": v, "unit": unit_of(n)} for n, v in to_flat(p).items()}}
-    doc.update(extra or {})
-    write_json_atomic(path, doc)
-    return path
-
-
-def _umask_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def write_json_atomic(path: Path, doc: dict) -> None:
-    """Write JSON to a temporary file beside ``path`` and rename it (readable like a normal file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=2)
-            f.write("\n")
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def load(path: str | os.PathLike, base: Params | None = None, *, require_all: bool = True) -> Params:
-    """Read a parameter file; every problem is reported with the file and parameter name."""
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ParameterError(f"{path}: no such parameter file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ParameterError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("parameters"), dict):
-        raise ParameterError(f'{path}: expected an object with a "parameters" object inside')
-    return parse_parameters(doc["parameters"], str(path), base, require_all=require_all)
-
-
-def parse_parameters(entries: dict, source: str, base: Params | None = None, *,
-                     require_all: bool = True) -> Params:
-    base = default_params() if base is None else base
-    known = flat_names(base)
-    problems, values = [], {}
-    for name, entry in entries.items():
-        if name not in known:
-            problems.append(f"unknown parameter {name!r}")
-            continue
-        if not isinstance(entry, dict) or "value" not in entry or "unit" not in entry:
-            problems.append(f'{name}: expected {{"value": number, "unit": "{unit_of(name)}"}}')
-            continue
-        unit, value = entry["unit"], entry["value"]
-        if unit != unit_of(name):
-            hint = _UNIT_HINTS.get(unit, "")
-            problems.append(f"{name}: unit {unit!r} given, expected {unit_of(name)!r}"
-                            + (f" ({hint})" if hint else ""))
-            continue
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            problems.append(f"{name}: value {value!r} is not a number")
-            continue
-        values[name] = float(value)
-    if require_all:
-        missing = [n for n in known if n not in entries]
-        if missing:
-            problems.append(f"missing parameter(s) {missing[:6]}{' ...' if len(missing) > 6 else ''} "
-                            f"({len(missing)} in all); write a complete file with `coexos-id params --defaults`")
-    if problems:
-        raise ParameterError(f"{source}: " + "; ".join(problems))
-    p = from_flat(values, base, source)
-    check(p, source)
-    return p

@@ -11,8 +11,45 @@ from __future__ import annotations
 
 import numpy as np
 
+from coexos_id.model import kinematics
+
 # Fixed thresholds of the tissue's Maxwell-slip bank [m] (the weights are parameters).
 HYSTERESIS_THRESHOLDS_M = (0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3, 16e-3)
+
+# Smoothing of the laws that the simulation and the controller share (the defaults of
+# ``physics.forces.SimConfig``; the controller, which has no SimConfig, takes them from here).
+SLIP_SMOOTHING = 0.1               # play operators' saturation width, fraction of each threshold
+SLIP_DIRECTION_EPS_M = 1e-7        # displacement increment below which a reversal is blended
+DRIVE_W_STRIBECK_RAD_S = 1e-2      # Stribeck velocity of the drives' friction
+
+
+def spring_force(q, stiffness, preload):
+    """Linear spring with preload [N]: ``-(k q + preload)``. (n,) -> (n,)  (Plain arithmetic: any namespace.)"""
+    return -(stiffness * q + preload)
+
+
+def balance_spring_torque(q_r2, balance_r2_nm, xp=np):
+    """Torque of R2's balance spring on the link [N*m]: ``balance * sin(q_R2)`` (scalar)."""
+    return balance_r2_nm * xp.sin(q_r2)
+
+
+def humeral_elevation_rad(humerus_rot, xp=np):
+    """Angle of the humerus's distal axis (-z of its frame) from the downward vertical [rad]. (3,3) -> ()"""
+    cos_phi = humerus_rot[2, 2]
+    sin_phi = xp.sqrt(humerus_rot[0, 2] ** 2 + humerus_rot[1, 2] ** 2 + 1e-12)
+    return xp.arctan2(sin_phi, cos_phi)
+
+
+def girdle_target_m(humerus_rot, l0_m, xp=np):
+    """Where the shoulder girdle pulls the GH: Eq. 5 at the humeral elevation, displacement from
+    phi = 0 [m] (``kinematics.gh_displacement_m``). (3,3) -> (3,)"""
+    return kinematics.gh_displacement_m(humeral_elevation_rad(humerus_rot, xp), l0_m, xp)
+
+
+def girdle_force(q_gh, target_m, stiffness):
+    """Shoulder girdle pulling the GH towards ``target_m`` (:func:`girdle_target_m`) [N]; its damping
+    is joint damping. (3,) -> (3,)  (Plain arithmetic: any namespace.)"""
+    return -stiffness * (q_gh - target_m)
 
 
 def smooth_friction_force(v, coulomb, stribeck, v_eps, v_stribeck, xp=np):

@@ -22,7 +22,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from coexos_id.model import kinematics
 from coexos_id.model.params import HYSTERESIS_THRESHOLDS_M, Params
 from coexos_id.physics import forcelaws
 from coexos_id.pytree import frozen_pytree
@@ -52,11 +51,11 @@ def default_sim_config() -> SimConfig:
         kp_nm_per_rad=a(3000.0, 4000.0, 1500.0, 800.0, 600.0),
         kd_nm_s_per_rad=a(150.0, 200.0, 60.0, 30.0, 25.0),
         slider_v_eps_m_s=a(1e-3), slider_v_stribeck_m_s=a(5e-3),
-        drive_w_eps_rad_s=a(2e-3), drive_w_stribeck_rad_s=a(1e-2),
+        drive_w_eps_rad_s=a(2e-3), drive_w_stribeck_rad_s=a(forcelaws.DRIVE_W_STRIBECK_RAD_S),
         stop_stiffness_n_per_m=a(1e5), stop_stiffness_nm_per_rad=a(200.0), stop_width_m=a(1e-3),
         lock_stiffness=a(1e5, 1e5, 1e5, 1e5, 200.0, 200.0),
         lock_damping=a(400.0, 400.0, 200.0, 200.0, 0.5, 0.5),
-        slip_smoothing=a(0.1), slip_direction_eps_m=a(1e-7))
+        slip_smoothing=a(forcelaws.SLIP_SMOOTHING), slip_direction_eps_m=a(forcelaws.SLIP_DIRECTION_EPS_M))
 
 
 @frozen_pytree
@@ -120,9 +119,7 @@ def smooth_friction(v, coulomb, stribeck, v_eps, v_stribeck):
     return forcelaws.smooth_friction(v, coulomb, stribeck, v_eps, v_stribeck, jnp)
 
 
-def spring_force(q, stiffness, preload):
-    """Linear spring with preload [N]: ``-(k q + preload)``. (n,) -> (n,)"""
-    return -(stiffness * q + preload)
+spring_force = forcelaws.spring_force        # linear spring with preload [N], ``-(k q + preload)``
 
 
 def end_stop_force(q, lo, hi, stiffness, width):
@@ -148,16 +145,13 @@ def small_rotation_vector(r_rel):
 
 
 def humeral_elevation_rad(humerus_rot):
-    """Angle of the humerus's distal axis (-z of its frame) from the downward vertical [rad]."""
-    cos_phi = humerus_rot[2, 2]
-    sin_phi = jnp.sqrt(humerus_rot[0, 2] ** 2 + humerus_rot[1, 2] ** 2 + 1e-12)
-    return jnp.arctan2(sin_phi, cos_phi)
+    """``forcelaws.humeral_elevation_rad`` in JAX: the humerus's angle from the downward vertical [rad]."""
+    return forcelaws.humeral_elevation_rad(humerus_rot, jnp)
 
 
 def girdle_force(q_gh, humerus_rot, l0_m, stiffness):
-    """Shoulder girdle pulling the GH towards Eq. 5 [N] (damping is in dof_damping). (3,) -> (3,)"""
-    target = kinematics.gh_displacement_m(humeral_elevation_rad(humerus_rot), l0_m)
-    return -stiffness * (q_gh - target)
+    """``forcelaws.girdle_force`` in JAX: the GH pulled towards Eq. 5 at the humeral elevation [N]. (3,) -> (3,)"""
+    return forcelaws.girdle_force(q_gh, forcelaws.girdle_target_m(humerus_rot, l0_m, jnp), stiffness)
 
 
 def tissue_wrench(exo_pos, exo_rot, arm_pos, arm_rot, v_rel, w_rel, slip, axial_prev, tissue, cuff, cfg):
@@ -204,7 +198,7 @@ def generalized_forces(snap: Snapshot, state: TissueState, p: Params, cond: Cond
     pd = cfg.kp_nm_per_rad * (q_ref - q) + cfg.kd_nm_s_per_rad * (qd_ref - w)
     fric, slope = smooth_friction(w, dr.coulomb_nm, dr.stribeck_nm, cfg.drive_w_eps_rad_s,
                                   cfg.drive_w_stribeck_rad_s)
-    balance = jnp.zeros(5, dt).at[1].set(dr.balance_r2_nm * jnp.sin(q[1]))
+    balance = jnp.zeros(5, dt).at[1].set(forcelaws.balance_spring_torque(q[1], dr.balance_r2_nm, jnp))
     drive = pd + fric + balance
     qfrc = qfrc.at[a_d].add(drive + slope * w)
     damp = damp.at[a_d].add(slope)

@@ -49,6 +49,12 @@ class ReferenceSimulator:
         self.d.qpos[:] = np.asarray(self.sim.initial_qpos(np.asarray(q_ref0, dtype=float)))
         self.state = jax.tree.map(np.asarray, initial_tissue_state())
 
+    def compile_forces(self, q_ref, qd_ref) -> None:
+        """Compile the jitted force function now (it takes seconds) rather than in the first
+        :meth:`step`: the forces of the current state are computed and discarded, nothing changes."""
+        mujoco.mj_fwdPosition(self.m, self.d)
+        self._forces(self.snapshot(), self.state, self.p, self.cond, q_ref, qd_ref, self.cfg)
+
     def snapshot(self) -> Snapshot:
         m, d, idx = self.m, self.d, self.sim.idx
         def jac(site):

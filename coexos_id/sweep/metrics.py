@@ -53,7 +53,7 @@ def _range_unit(joint: str) -> str:
 
 
 def metric_names(groups) -> list[str]:
-    """Metric names in output order for the chosen groups (``sweep_config.METRIC_GROUPS``)."""
+    """Metric names in output order for the chosen groups (``sweep.schema.METRIC_GROUPS``)."""
     out = []
     if "d_max" in groups:
         out += [f"d{k}_max_m" for k in range(1, 5)]

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from coexos_id import fileio
+
 DEFAULT_METRICS = ("d3_max_m", "d3_loop_area_m_rad", "torque_R2_rms_nm", "force_upper_arm_peak_n",
                    "range_violation_time_s")
 
@@ -68,15 +70,13 @@ def binned_mean(x, y, z, bins: int):
 
 
 def _save(fig, path: Path, overwrite: bool) -> Path:
-    from coexos_id.sweep.run import _write_atomic
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
-    _write_atomic(path, lambda t: fig.savefig(t, format="png", dpi=110))
+    fileio.write_atomic(path, lambda t: fig.savefig(t, format="png", dpi=110), fsync=True)
     return path
 
 
 def write_sensitivity_csv(path: Path, params, metrics, rho: np.ndarray, overwrite: bool) -> Path:
-    from coexos_id.sweep.run import _write_atomic
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
     buf = io.StringIO()
@@ -84,7 +84,7 @@ def write_sensitivity_csv(path: Path, params, metrics, rho: np.ndarray, overwrit
     w.writerow(["metric", *params])
     for m, row in zip(metrics, rho):
         w.writerow([m, *(f"{v:.4f}" for v in row)])
-    _write_atomic(path, lambda t: t.write_text(buf.getvalue()))
+    fileio.write_atomic(path, lambda t: t.write_text(buf.getvalue()), fsync=True)
     return path
 
 

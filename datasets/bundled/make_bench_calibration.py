@@ -1,7 +1,7 @@
 """Make ``bench_calibration.json``: the bundled device's bench calibration and a population prior.
 
 The bundled dataset's device (one machine, ``truth.json`` -> ``device``) had its parameters drawn
-from the generator's priors, so ``params.default_params()`` is *not* that machine: a fit of a
+from the generator's spreads, so ``params.default_params()`` is *not* that machine: a fit of a
 patient that holds the device at the defaults soaks the device's differences up into the patient's
 parameters (the demo of session 1 fitted P3 at 76 N/m against a true 139 N/m). A lab measures its
 device once on the bench; this script stands in for that measurement:
@@ -11,10 +11,10 @@ device once on the bench; this script stands in for that measurement:
   group, with the bench method that would give it);
 * every participant parameter = the population value of ``params.default_params()`` (a patient is
   not measured on the bench), and ``cohort`` holds the population spread of the tissue and shoulder
-  parameters from the generator's priors (``coexos_id/data/cohort.py``: ``PRIORS``,
+  parameters from the generator's spreads (``coexos_id/data/population.py``: ``SPREADS``,
   ``TISSUE_SCALE_SD``) — the Gaussian prior of the new-patient fit, standing in for a cohort fit.
 
-The file is a complete parameter file (``params.load`` reads it) in the format of a fit's
+The file is a complete parameter file (``paramfile.load`` reads it) in the format of a fit's
 ``params.json``, so ``coexos-id fit ... --prior datasets/bundled/bench_calibration.json`` runs the
 new-patient workflow (``fit/README.md``) on it. Each device entry carries ``sd`` (the bench
 uncertainty, SI). Regenerate from the repository root (seconds; the same seed gives the same file)::
@@ -59,26 +59,26 @@ def bench_rule(name: str):
 
 
 def population_sd(name: str, value: float) -> float | None:
-    """Absolute spread of a participant parameter across the population (generator's priors)."""
-    from coexos_id.data import cohort
-    pr = cohort._prior_for(name, cohort.PARTICIPANT_PRIORS)   # noqa: SLF001 -- the priors' one reader
+    """Absolute spread of a participant parameter across the population (the generator's spreads)."""
+    from coexos_id.data import population
+    pr = population.spread_for(name, population.PARTICIPANT_SPREADS)
     if pr is None or pr.kind == "fixed":
         return None
     if pr.kind == "normal":
         return pr.sd
     sd_log = pr.sd
     if re.match(r"^tissue\.\w+\.hysteresis_", name):          # per-cuff common factor on top
-        sd_log = math.hypot(pr.sd, cohort.TISSUE_SCALE_SD)
+        sd_log = math.hypot(pr.sd, population.TISSUE_SCALE_SD)
     return abs(value) * sd_log
 
 
 def build(truth_path: Path, seed: int = SEED) -> dict:
-    from coexos_id.model import params as P
+    from coexos_id.model import params
     truth = json.loads(truth_path.read_text())
     true_dev = {n: e["value"] for n, e in truth["device"]["parameters"].items()}
     rng = np.random.Generator(np.random.PCG64(seed))
-    defaults = P.default_params()
-    flat = P.to_flat(defaults)
+    defaults = params.default_params()
+    flat = params.to_flat(defaults)
     doc_params, bench = {}, {}
     for n in flat:
         if n in true_dev:
@@ -88,21 +88,21 @@ def build(truth_path: Path, seed: int = SEED) -> dict:
             sd_si = abs(true_dev[n]) * sd if kind == "rel" else sd
             flat[n] = v
             bench[n] = {"sd": sd_si, "method": how}
-    p = P.from_flat(flat, defaults)          # checks bounds and units of every value
-    for n, v in P.to_flat(p).items():
-        e = {"value": float(v), "unit": P.unit_of(n)}
+    p = params.from_flat(flat, defaults)     # checks bounds and units of every value
+    for n, v in params.to_flat(p).items():
+        e = {"value": float(v), "unit": params.unit_of(n)}
         if n in bench:
             e["sd"] = bench[n]["sd"]
             e["bench"] = bench[n]["method"]
         doc_params[n] = e
     population = {}
-    for n, v in P.to_flat(defaults).items():
+    for n, v in params.to_flat(defaults).items():
         if n.startswith(("tissue.", "shoulder.")):
             sd = population_sd(n, float(v))
             if sd:
-                population[n] = {"mean": float(v), "std": float(sd), "unit": P.unit_of(n)}
+                population[n] = {"mean": float(v), "std": float(sd), "unit": params.unit_of(n)}
     return {
-        "format": P.FORMAT, "version": P.FORMAT_VERSION,
+        "format": params.FORMAT, "version": params.FORMAT_VERSION,
         "description": ("Bench calibration of the bundled dataset's device (simulated: the generator's true "
                         "values plus the bench measurement error stated per entry as sd) and the population "
                         "values of the participant parameters. 'cohort' is the population spread used as the "
@@ -122,13 +122,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=SEED)
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args(argv)
-    from coexos_id.model import params as P
+    from coexos_id import fileio
+    from coexos_id.model import paramfile
     if a.out.exists() and not a.overwrite:
         print(f"{a.out} exists; pass --overwrite to replace it", file=sys.stderr)
         return 2
     doc = build(a.truth, a.seed)
-    P.write_json_atomic(a.out, doc)
-    P.load(a.out)                            # the file must load as a parameter set
+    fileio.write_json_atomic(a.out, doc)
+    paramfile.load(a.out)                    # the file must load as a parameter set
     print(f"wrote {a.out}: {sum('sd' in e for e in doc['parameters'].values())} bench-calibrated device "
           f"parameters, population prior on {len(doc['cohort'])} participant parameters")
     return 0

@@ -1,0 +1,256 @@
+"""The simulated device: the emulated drives, the draw-wire module and the e-stop node on one
+python-can bus, in front of a plant (``plant.Plant``: C MuJoCo; ``plant.LightPlant``: a timing load).
+
+Timing
+    The plant advances on SYNC: each SYNC latches the RPDOs received before it, samples the
+    state into the TPDOs, then steps ``period / 1 ms`` times with the latched torques (CiA 301
+    synchronous semantics: an RPDO of cycle k acts from SYNC k+1).  With no SYNC the plant is
+    frozen; the drives' master-heartbeat watchdog runs on its own thread.
+
+Faults
+    ``faults.FaultSpec``: the bus faults (loss, delay) by ``faults.FaultyBus`` in front of the
+    device, the node faults (drive fault, EMCY, heartbeat stop, encoder spike, e-stop) here, on
+    the SYNC of their time.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import can
+import canopen
+import numpy as np
+
+from coexos_id.control import cia402
+from coexos_id.control.profile import DeviceProfile
+from coexos_id.control.sim.drives import (
+    EMCY_HEARTBEAT,
+    EMCY_OVERCURRENT,
+    EMCY_TEMPERATURE,
+    SimDrawWire,
+    SimDrive,
+)
+from coexos_id.control.sim.faults import MASTER_SIDE, FaultyBus, SyncClock
+from coexos_id.model import names
+
+log = logging.getLogger(__name__)
+
+
+class SimDevice:
+    """The whole simulated device on one python-can bus (see the module docstring)."""
+
+    def __init__(self, profile: DeviceProfile, bus: can.BusABC, plant, *, faults=(), seed: int = 0,
+                 motor_rated_torque_nm=None, estop_period_s: float = 0.01, sync_time: bool = False):
+        """``plant``: a ``plant.Plant`` or ``plant.LightPlant``.  ``sync_time``: heartbeats, the
+        master-heartbeat watchdog and the e-stop node run on SYNC time
+        (lock-step simulation: deterministic whatever the CPU load); else on the wall clock."""
+        self.profile = profile
+        self.sync_time = sync_time
+        self.period = profile.bus.period_s
+        self.n_sub = int(round(self.period / plant.sim.dt))
+        self.metrics = getattr(plant, "metrics", False)
+        if self.n_sub < 1 or abs(self.n_sub * plant.sim.dt - self.period) > 1e-9:
+            raise ValueError(f"SYNC period {self.period * 1e3:g} ms must be a multiple of the plant step "
+                             f"{plant.sim.dt * 1e3:g} ms (use sync_hz = 1000, 500, 250, ...)")
+        self.plant = plant
+        self.faults = [f for f in faults if f.kind not in MASTER_SIDE]
+        self.clock = SyncClock(self.period)
+        self.bus = FaultyBus(bus, [f for f in self.faults if f.kind in ("frame_loss", "delay")], self.clock, seed=seed,
+                             count_sync=True)
+        self.network = canopen.Network(self.bus)
+        self.network.NOTIFIER_CYCLE = 0.05
+        rated = motor_rated_torque_nm or [None] * 5
+        self.drives = [SimDrive(j, i, self.network, str(profile.drive_eds), motor_rated_torque_nm=rated[i],
+                                sync_time=sync_time) for i, j in enumerate(profile.joints)]
+        self.draw = SimDrawWire(profile, self.network, sync_time) if profile.draw_wire is not None else None
+        self.network.subscribe(cia402.NMT_COB_ID, self._guard(self._on_nmt))
+        self.network.subscribe(cia402.SYNC_COB_ID, self._guard(self._on_sync))
+        self.network.subscribe(0x700 + profile.bus.master_node_id, self._guard(self._on_master_heartbeat))
+        self.sync_count = 0
+        self._master_seen: float | None = None
+        self._master_seen_sync: float | None = None
+        self._fired: set[int] = set()
+        self.injected: list[tuple[str, str | None, int]] = []    # (kind, joint, SYNC count when injected)
+        self._estop_task = None
+        self._estop_pressed = False
+        self.estop_period_s = estop_period_s
+        self.errors: list[str] = []
+        self.history: dict[str, list] = {k: [] for k in ("t_s", "q", "w", "torque", "sensor", "state", "tissue",
+                                                         "interaction", "d", "phi_h")}
+        self._stop = threading.Event()
+        self._watch = threading.Thread(target=self._watch_master, name="sim-master-watchdog", daemon=True)
+        self.enabled_at: float | None = None
+        self.task_started_at: float | None = None
+
+    def _guard(self, fn):
+        def cb(*a):
+            try:
+                fn(*a)
+            except Exception as e:               # never let a callback stop the device's Notifier
+                self.errors.append(f"{fn.__name__}: {e!r}")
+                log.exception("simulated device callback failed")
+        return cb
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> None:
+        self.network.connect()
+        for d in self.drives:
+            d.node.nmt.send_command(0x80)        # boot -> PRE-OPERATIONAL
+        if self.draw is not None:
+            self.draw.node.nmt.send_command(0x80)
+        if self.profile.estop is not None and not self.sync_time:
+            self._estop_task = self.network.send_periodic(self.profile.estop.cob_id, [0], self.estop_period_s)
+        self._watch.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._estop_task is not None:
+            try:
+                self._estop_task.stop()
+            except Exception:
+                pass
+        for d in self.drives:
+            d.node.nmt.stop_heartbeat()
+        if self.draw is not None:
+            self.draw.node.nmt.stop_heartbeat()
+        try:
+            self.network.disconnect()
+        except Exception as e:
+            self.errors.append(f"disconnect: {e!r}")
+        self._watch.join(timeout=1.0)
+
+    # -- callbacks -----------------------------------------------------------------------------
+    def _on_nmt(self, can_id, data, timestamp):
+        cmd, node_id = data[0], data[1]
+        if cmd != 0x01:
+            return
+        self._adopt_cycle_period()
+        for d in self.drives:
+            if node_id in (0, d.node.id):
+                d.on_operational()
+        if self.draw is not None and node_id in (0, self.draw.node.id):
+            self.draw.on_operational()
+
+    def _adopt_cycle_period(self) -> None:
+        """The master writes the SYNC period to 0x1006; the plant steps period / 1 ms per SYNC."""
+        try:
+            us = int(self.drives[0].node.sdo[cia402.CYCLE_PERIOD].raw)
+        except Exception:
+            return
+        if us <= 0:
+            return
+        n = int(round(us * 1e-6 / self.plant.sim.dt))
+        if n < 1 or abs(n * self.plant.sim.dt - us * 1e-6) > 1e-9:
+            self.errors.append(f"communication cycle period {us} us is not a multiple of the plant step")
+            return
+        self.period, self.n_sub = us * 1e-6, n
+        self.clock.period_s = self.period
+
+    def _on_master_heartbeat(self, can_id, data, timestamp):
+        self._master_seen = time.perf_counter()
+        self._master_seen_sync = self.clock.t_s
+
+    def _check_master(self, age_s: float, scale: float = 1.0) -> None:
+        for d in self.drives:
+            try:
+                raw = d.node.sdo[cia402.CONSUMER_HEARTBEAT][1].raw
+            except Exception:
+                continue
+            timeout_ms = raw & 0xFFFF
+            if timeout_ms and age_s > scale * timeout_ms * 1e-3 and d.state not in (
+                    cia402.FAULT, cia402.SWITCH_ON_DISABLED):
+                d.fault(EMCY_HEARTBEAT)
+
+    def _watch_master(self):
+        """Consumer heartbeat (0x1016) of every drive: a silent master means quick stop -> fault.
+        On SYNC time the SYNC handler checks; this thread then only catches a master that stopped
+        sending SYNC altogether (at 100x the timeout: lock-step cycles may be slow on a loaded CPU)."""
+        while not self._stop.wait(0.002):
+            seen = self._master_seen
+            if seen is not None:
+                self._check_master(time.perf_counter() - seen, 100.0 if self.sync_time else 1.0)
+
+    def _inject(self, t: float) -> None:
+        for k, f in enumerate(self.faults):
+            if f.kind in ("frame_loss", "delay") or t < f.t_s or k in self._fired:
+                if f.kind == "drive_fault" and k in self._fired and f.duration_s is not None and t >= f.t_s + f.duration_s:
+                    self._drive(f.joint).fault_cause = False
+                continue
+            self._fired.add(k)
+            self.injected.append((f.kind, f.joint, self.sync_count))
+            if f.kind == "drive_fault":            # drive_fault@T:R2=0: statusword only, no EMCY
+                d = self._drive(f.joint)
+                d.fault_cause = True
+                d.fault(EMCY_OVERCURRENT, emcy=f.value != 0)
+            elif f.kind == "emcy":
+                self._drive(f.joint).node.emcy.send(int(f.value) if f.value else EMCY_TEMPERATURE, 0x08)
+            elif f.kind == "heartbeat_stop":
+                d = self._drive(f.joint)
+                d.node.nmt.stop_heartbeat()
+            elif f.kind == "encoder_spike":
+                self._drive(f.joint).spike_rad = f.value if f.value is not None else 0.2
+            elif f.kind == "estop":
+                if self._estop_task is not None:
+                    self._estop_task.update([1])
+                self._estop_pressed = True
+
+    def _sync_time_services(self, t: float) -> None:
+        """Heartbeats, the e-stop node and the master watchdog on SYNC time."""
+        nodes = [d.node for d in self.drives] + ([self.draw.node] if self.draw is not None else [])
+        for node in nodes:
+            nmt = node.nmt
+            if nmt.period_ms and not nmt.silent:
+                every = max(1, int(round(nmt.period_ms * 1e-3 / self.period)))
+                if self.sync_count % every == 0:
+                    self.network.send_message(0x700 + node.id, bytes([nmt._state]))
+        if self.profile.estop is not None:
+            every = max(1, int(round(self.estop_period_s / self.period)))
+            if self.sync_count % every == 0:
+                self.network.send_message(self.profile.estop.cob_id, bytes([1 if self._estop_pressed else 0]))
+        if self._master_seen_sync is not None:
+            self._check_master(t - self._master_seen_sync)
+
+    def _drive(self, joint: str) -> SimDrive:
+        return self.drives[names.ACTIVE_JOINTS.index(joint)]
+
+    def _on_sync(self, can_id, data, timestamp):
+        self.sync_count += 1
+        t = self.clock.t_s                        # bus time (SYNCs on the wire), the faults' schedule
+        self._inject(t)
+        if self.sync_time:
+            self._sync_time_services(t)
+        plant = self.plant
+        for d in self.drives:
+            d.latch_rpdo()
+        if self.enabled_at is None and all(d.state == cia402.ENABLED for d in self.drives):
+            self.enabled_at = t
+        if (self.enabled_at is not None and plant.participant.start_step is None
+                and t >= self.enabled_at + self.profile.safety.soft_start_s):
+            plant.participant.start(plant.steps)      # the participant moves once the device's soft start is done
+            self.task_started_at = t
+        q, w, tau_s = plant.q, plant.w, plant.sensor_reading()
+        for i, d in enumerate(self.drives):
+            d.sample(q[i], w[i], tau_s[i])
+            d.transmit(self.network)
+        if self.draw is not None:
+            self.draw.transmit(self.network, plant.d_m)
+        torque = np.array([d.torque_nm() for d in self.drives])
+        plant.set_brakes([d.braked() for d in self.drives])
+        plant.advance(torque, self.n_sub)
+        h = self.history
+        h["t_s"].append(t)
+        h["q"].append(q)
+        h["w"].append(w)
+        h["torque"].append(torque)
+        h["sensor"].append(tau_s)
+        h["state"].append([d.statusword() for d in self.drives])
+        h["tissue"].append(plant.tissue_force.copy())
+        h["interaction"].append(plant.interaction.copy())
+        h["d"].append(plant.d_m)
+        h["phi_h"].append(plant.humeral_elevation())
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The per-SYNC record of the plant (truth), as arrays."""
+        return {k: np.asarray(v) for k, v in self.history.items()}

@@ -1,0 +1,126 @@
+"""What a fit is asked to do: the recipe (``fit/*.toml``, :class:`FitConfig`) and the names it fits.
+
+The recipe's ``[fit]`` table is read by :func:`coexos_id.fileio.read_toml` and checked by
+:func:`coexos_id.fileio.check_table` against :class:`FitConfig`'s fields: their annotations give
+the types, their ``metadata`` the allowed choices and bounds.  Checks that need the model or the
+data (unknown parameter names, drive friction, considered parameters) are made where the problem
+is built (``identify/problem.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+from pathlib import Path
+
+from coexos_id import fileio
+from coexos_id.model import params
+
+DEVICE_PREFIXES = ("sliders.", "drives.")
+PARTICIPANT_PREFIXES = ("tissue.", "shoulder.")
+# The drives' parameters that act between motor and output torque sensor: with the fit's drives
+# following the measured angles (``drive_feedforward``) they change no simulated channel, so they
+# are not in the default recipe and fitting them draws a warning; identifying them needs motor
+# currents (fit/README.md, "Time step").
+DRIVE_PARAMETERS_BEHIND_SENSOR = ("coulomb_nm", "stribeck_nm", "viscous_nm_s_per_rad", "armature_kg_m2")
+# ... of which the gear friction is left out of the fit's simulation altogether: the feed-forward
+# would take it at the measured velocity and the simulated drive at the simulated one, and where a
+# joint reverses or starts the two signs differ for a sample -- a 2 N*m spike in T2 that was
+# nearly all of the model error at the truth (fit/README.md, "Drive friction").  Refused as unknowns.
+DRIVE_FRICTION_LEFT_OUT = ("coulomb_nm", "stribeck_nm")
+
+# Largest simulation step at which the default friction laws are resolved: at 1 ms (and 0.5 ms) the
+# forward-mode tangent of d3 matches central differences to 1e-9, at 2 ms it is 1e5 times too large
+# and d3 is 1.4 mm off in Experiment I (fit/README.md, "Time step").
+COARSEST_RESOLVED_STEP_S = 1e-3
+
+# First-order optimisers of optax that a recipe may name (``optimizer = "adam"``): each is called as
+# ``optax.NAME(learning_rate)`` and steps on the gradient ``J^T r`` of the recipe's Jacobian.
+OPTAX_OPTIMIZERS = ("adam", "adamw", "nadam", "adabelief", "rmsprop", "sgd")
+OPTIMIZERS = ("levenberg-marquardt",) + OPTAX_OPTIMIZERS
+# How the Jacobian is computed (``identify/residuals.py``, ``resolve_jacobian_mode``).
+JACOBIAN_MODES = ("auto", "vmap", "loop", "fd")
+INTERVALS = ("hac", "gauss-newton")
+
+
+class FitError(ValueError):
+    """A fit that cannot be set up or run; the message says what to change."""
+
+
+def _consider_table(raw) -> tuple[tuple[str, float], ...]:
+    """``[fit.consider]``: parameter name = standard deviation -> ((name, sd), ...) sorted by name."""
+    if not isinstance(raw, dict) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0
+                                            for x in raw.values()):
+        raise ValueError("must be a table of parameter name = standard deviation (SI, > 0), "
+                         "e.g. \"geometry.d0_m\" = 0.002")
+    return tuple(sorted((str(n), float(x)) for n, x in raw.items()))
+
+
+def _field(default, **meta):
+    return dataclasses.field(default=default, metadata=meta)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """A fit recipe (``fit/*.toml``, table ``[fit]``); ``metadata`` holds each key's choices and bounds."""
+    # Not the drives' friction, viscosity or armature: DRIVE_PARAMETERS_BEHIND_SENSOR.
+    device: tuple[str, ...] = ("sliders.*", "drives.R2.balance_r2_nm")
+    participant: tuple[str, ...] = ("tissue.*", "shoulder.l0_m", "shoulder.girdle_stiffness_n_per_m")
+    fit_offsets: bool = True
+    max_iterations: int = _field(15, min=0)
+    tolerance: float = _field(1e-6, min=0.0)     # stop when the relative cost decrease is below this
+    lambda0: float = _field(1e-2, gt=0.0)
+    timestep_s: float = _field(0.001, gt=0.0)    # simulation step of the fit (data may be logged at any rate);
+                                                 # > 1 ms under-resolves the sliders' stick-slip (fit/README.md)
+    substeps: int = _field(10, min=1)            # steps per simulated sample (0.001 s x 10 = 100 Hz)
+    x64: bool = True
+    seed: int = 0
+    displacement_noise_m: float = _field(5e-4, gt=0.0)   # sigma of d1-d3 (draw-wire noise and resolution)
+    torque_noise_nm: float = _field(0.3, gt=0.0)         # sigma of T1-T5
+    prior_relative_std: float = _field(0.0, min=0.0)     # > 0: weak prior around the start values (MAP)
+    jacobian: str = _field("auto", choices=JACOBIAN_MODES)
+    # "vmap" (exact, all JVP columns at once), "loop" (exact, one compiled JVP per column), "fd" (central
+    # differences of step fd_step, all columns and trials in one batched call: no JVP), "auto" (fd on a
+    # CPU, vmap on a GPU)
+    max_trial_s: float = _field(60.0, gt=0.0)
+    drive_feedforward: bool = True       # drives follow the measured angles (tracking-error feed-forward)
+    consider: tuple[tuple[str, float], ...] = _field((), parse=_consider_table)
+    # ((flat name, sd [SI]), ...): parameters held fixed whose uncertainty the intervals carry (consider
+    # covariance; TOML table [fit.consider]; fit/README.md, "Considered parameters")
+    consider_iterations: int = _field(8, min=1)   # Levenberg-Marquardt iterations of each considered refit
+    start_transient_s: float = _field(0.02, min=0.0)
+    # samples of each trial's first seconds carry no weight: the simulation starts at rest with the drive
+    # loop unloaded, a log need not (fit/README.md, "Drive friction")
+    max_step: float = _field(0.5, min=0.0)       # largest LM step per unknown, unconstrained units (0: none)
+    fd_step: float = _field(1e-2, min=0.0)       # central-difference step where the exact Jacobian explodes (0: never)
+    jacobian_blowup: float = _field(1e3, gt=0.0)  # ... i.e. a column grows past this factor of its start value
+    intervals: str = _field("hac", choices=INTERVALS)  # "hac": Newey-West sandwich; "gauss-newton": s^2 (J^T J)^-1
+    reweight_channels: bool = False      # two-stage: refit with the noise levels the residuals show (fit/README.md)
+    optimizer: str = _field("levenberg-marquardt", choices=OPTIMIZERS)  # or a first-order optax optimiser on J^T r
+    learning_rate: float = _field(0.02, gt=0.0)  # optax optimisers: step size (unconstrained units for adam & co.)
+    shooting_segments: int = _field(1, min=1)
+    # > 1: first a multiple-shooting stage with this many segments per trial (identify/shooting.py), then
+    # single shooting from its result; 1: single shooting only
+    shooting_iterations: int = _field(8, min=1)  # iterations of that stage at most
+
+    @classmethod
+    def load(cls, path: Path | str) -> FitConfig:
+        """The recipe's ``[fit]`` table; every problem is one line naming the file and the key."""
+        doc = fileio.read_toml(path, "fit config", FitError)
+        kw, problems = fileio.check_table(doc.get("fit", {}), cls, "fit")
+        if problems:
+            raise FitError("\n".join(f"{path}: {p}" for p in problems))
+        return cls(**kw)
+
+
+def select_names(patterns: tuple[str, ...], allowed_prefixes: tuple[str, ...], what: str) -> tuple[str, ...]:
+    """Expand glob patterns over the identifiable names; a pattern that matches nothing is an error."""
+    pool = [n for n in params.flat_names() if n.startswith(allowed_prefixes) and not n.endswith("armature_kg_m2")]
+    out = []
+    for pat in patterns:
+        hits = [n for n in pool if fnmatch.fnmatchcase(n, pat)]
+        if not hits:
+            raise FitError(f"{what} pattern {pat!r} matches no parameter; {what} parameters start with "
+                           f"{allowed_prefixes} (see `coexos-id params --list`)")
+        out += [h for h in hits if h not in out]
+    return tuple(out)

@@ -1,0 +1,264 @@
+"""The optimisers: THE Levenberg-Marquardt loop, its guard against exploding Jacobians, and the optax loop.
+
+:func:`levenberg_marquardt` is the one damped Gauss-Newton loop of the package, on any objective
+``evaluate(u, jacobian) -> (r, J | None, aux)``.  Its users:
+
+* the fit (``run.py``) and the consider refits (``uncertainty.py``), through
+  :func:`fit_levenberg_marquardt`: the recipe's settings on a ``FitProblem``, with the guard;
+* multiple shooting (``shooting.solve``) on the lifted unknowns, the step limit on the parameters only;
+* the benchmark against mujoco.sysid (``benchmarks/fit_vs_mujoco_sysid/run.py``) on its bare-MJCF
+  objective.
+
+Pure NumPy around the caller's compiled functions; logging goes to the ``coexos_id.identify``
+logger, progress and checkpoints to the caller's ``on_step``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+log = logging.getLogger(__package__)        # "coexos_id.identify"
+
+OPTAX_PATIENCE = 50         # iterations without a gain of `tolerance` after which an optax fit stops
+LAMBDA_UP, LAMBDA_DOWN, LAMBDA_MIN = 4.0, 3.0, 1e-9
+
+
+def lm_step(J: np.ndarray, r: np.ndarray, lam: float) -> np.ndarray:
+    """Levenberg-Marquardt step with Marquardt's diagonal scaling: (J^T J + lam diag(J^T J)) du = -J^T r."""
+    JtJ = J.T @ J
+    g = J.T @ r
+    d = np.maximum(np.diag(JtJ), 1e-12 * max(np.max(np.diag(JtJ)), 1e-300))
+    A = JtJ + lam * np.diag(d)
+    try:
+        return -np.linalg.solve(A, g)
+    except np.linalg.LinAlgError:
+        return -np.linalg.lstsq(A, g, rcond=None)[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class LMOptions:
+    """Settings of :func:`levenberg_marquardt`.
+
+    Each iteration tries ``lm_step(J, r, lam)``, raising lambda x4 until the cost falls (``tries``
+    times at most), and lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0
+    scales a step down so that its largest entry among the first ``clipped`` (None: all) is at most
+    that (a trust region in unconstrained units).  Stops when no step lowers the cost, the relative
+    fall of an accepted step is below ``tolerance``, its largest entry is below ``step_tolerance``,
+    or after ``iterations``.
+    """
+    iterations: int
+    lambda0: float = 1e-2
+    tolerance: float = 1e-6
+    max_step: float = 0.0
+    clipped: int | None = None
+    tries: int = 10
+    step_tolerance: float = 1e-8
+
+    def clip(self, du: np.ndarray) -> np.ndarray:
+        big = np.max(np.abs(du[:self.clipped])) if self.max_step > 0 else 0.0
+        return du * (self.max_step / big) if big > self.max_step else du
+
+
+@dataclasses.dataclass(frozen=True)
+class JacobianGuard:
+    """Central differences where exact Jacobians mislead (fit/README.md, "Uncertainty").
+
+    ``fd_jacobian(u)``: the objective's Jacobian by central differences at a macroscopic step
+    (``fd_step``, for the log): the slope of a cost that is rough at small scales.  A Jacobian is
+    *sane* while it is finite and no column has grown past ``blowup`` times its norm in the start
+    Jacobian (the scale of an exploding stick-slip tangent).
+    """
+    fd_jacobian: Callable[[np.ndarray], np.ndarray]
+    blowup: float
+    fd_step: float
+
+    def check(self, J0: np.ndarray) -> Callable[[np.ndarray], bool]:
+        """``sane(J)`` against the column norms of the start Jacobian ``J0``."""
+        ref_norms = np.maximum(np.linalg.norm(J0, axis=0), 1e-300)
+
+        def sane(J) -> bool:
+            norms = np.linalg.norm(J, axis=0)
+            return bool(np.all(np.isfinite(J)) and np.all(norms < self.blowup * ref_norms))
+        return sane
+
+
+@dataclasses.dataclass
+class OptimizerState:
+    """Where an optimiser is (in ``on_step``) or stopped: the point, its residual ``r`` (and Jacobian
+    ``J`` and the caller's ``aux``, unless the caller did not want the last ones), the damping, the
+    costs ``0.5 |r|^2`` from the start, iterations run, central-difference Jacobians taken by the
+    guard, and why it stopped (``"iterations"``, ``"no improvement"``, ``"tolerance"``, ``"step"``,
+    ``"diverged"``, ``"patience"``)."""
+    u: np.ndarray
+    r: np.ndarray
+    J: np.ndarray
+    aux: object
+    lam: float
+    history: list
+    iterations: int = 0
+    converged: bool = False
+    n_fd: int = 0
+    stop: str = "iterations"
+
+
+def cost_of(r: np.ndarray) -> float:
+    """``0.5 |r|^2``; infinite where the residual is not finite (a diverged simulation)."""
+    return 0.5 * float(r @ r) if np.all(np.isfinite(r)) else math.inf
+
+
+def levenberg_marquardt(evaluate, u: np.ndarray, r: np.ndarray, J: np.ndarray, aux, options: LMOptions, *,
+                        guard: JacobianGuard | None = None, lam: float | None = None, history: list | None = None,
+                        final_jacobian: bool = True, on_step=None, label: str = "") -> OptimizerState:
+    """Levenberg-Marquardt from ``u`` (residual ``r``, Jacobian ``J``) on ``evaluate(u, jacobian: bool) -> (r, J, aux)``.
+
+    ``options``: :class:`LMOptions`.  With a ``guard`` the Jacobians are checked: where one is not
+    sane (a column exploded), or the last step's gain ratio was below 1/4 (a rough cost), the step
+    uses the guard's central differences; where no step of the exact Jacobian helps, it retries once
+    with them (lambda back at ``lambda0``).  ``lam``, ``history``: where a resumed loop left off.
+    ``final_jacobian = False``: the Jacobian at the end point is not computed (``J`` is the last one
+    used, ``r`` the end point's).  ``on_step(state)`` after every accepted step; ``label`` prefixes the
+    log lines.  ``converged`` is a Python bool: no step lowers the cost, or the tolerances stopped it.
+    """
+    say = f"{label}: " if label else ""
+    cost = 0.5 * float(r @ r)
+    st = OptimizerState(u, r, J, aux, options.lambda0 if lam is None else lam,
+                        [cost] if not history else list(history))
+    sane = guard.check(J) if guard is not None else None
+    use_fd = False
+    for it in range(options.iterations):
+        st.iterations = it + 1
+        if guard is not None and (use_fd or not sane(st.J)):
+            # Forward-mode tangents grow without bound where the stick-slip of a slider turns chaotic
+            # (fit/README.md, "Uncertainty"): the exact derivative of that point is useless for a step,
+            # and so is a linear model that predicted the last step badly.
+            log.info("%siteration %d: %s; using central differences (step %.3g)", say, it + 1,
+                     "the linear model predicted the last step badly" if use_fd and sane(st.J)
+                     else "the exact Jacobian explodes (stick-slip)", guard.fd_step)
+            st.J = guard.fd_jacobian(st.u)
+            st.n_fd += 1
+        step = _damped_step(evaluate, st, cost, options, guard, f"{say}iteration {it + 1}")
+        if step is None:
+            log.info("%sno step lowers the cost any more (lambda %.3g): converged", say, st.lam)
+            st.converged, st.stop = True, "no improvement"
+            break
+        du, r_new, cost_new = step
+        if guard is not None:
+            predicted = cost - 0.5 * float(np.sum((st.r + st.J @ du) ** 2))
+            use_fd = (cost - cost_new) < 0.25 * predicted          # gain ratio below 1/4: a rough cost
+        rel = (cost - cost_new) / max(cost, 1e-300)
+        st.u, st.r, cost = st.u + du, r_new, cost_new
+        st.lam = max(st.lam / LAMBDA_DOWN, LAMBDA_MIN)
+        st.history.append(cost)
+        small = np.max(np.abs(du)) < options.step_tolerance
+        st.converged = bool(rel < options.tolerance or small)
+        if st.converged:
+            st.stop = "tolerance" if rel < options.tolerance else "step"
+        if final_jacobian or not (st.converged or it + 1 == options.iterations):
+            st.r, st.J, st.aux = evaluate(st.u, True)
+        if on_step is not None:
+            on_step(st)
+        if st.converged:
+            break
+    return st
+
+
+def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, guard, where: str):
+    """The inner loop: raise lambda until a step lowers the cost -> ``(du, r_new, cost_new)`` or None.
+
+    With a ``guard``, a second round from central differences where the first found no step
+    (``st.J``, ``st.n_fd``, ``st.lam`` are updated in place).
+    """
+    for attempt in range(2):
+        for _ in range(options.tries):
+            du = options.clip(lm_step(st.J, st.r, st.lam))
+            r_new = evaluate(st.u + du, False)[0]
+            cost_new = cost_of(r_new)
+            if cost_new < cost:
+                return du, r_new, cost_new
+            st.lam *= LAMBDA_UP
+        if guard is None or attempt == 1:
+            return None
+        log.info("%s: no step of the exact Jacobian helps; retrying with central differences", where)
+        st.J = guard.fd_jacobian(st.u)
+        st.n_fd += 1
+        st.lam = options.lambda0
+    return None
+
+
+def fit_options(cfg, iterations: int) -> LMOptions:
+    """The recipe's (``FitConfig``) settings of the loop, for ``iterations``."""
+    return LMOptions(iterations, cfg.lambda0, cfg.tolerance, cfg.max_step)
+
+
+def jacobian_guard(pb, cfg) -> JacobianGuard | None:
+    """The fit's guard on ``pb`` (a ``FitProblem``): central differences of step ``cfg.fd_step``; None
+    where ``fd_step`` is 0 or every Jacobian is one already (``jacobian = "fd"``)."""
+    if not (cfg.fd_step > 0 and pb.jacobian_mode != "fd"):
+        return None
+    return JacobianGuard(lambda u: pb.evaluate(u, "fd")[1], cfg.jacobian_blowup, cfg.fd_step)
+
+
+def problem_objective(pb):
+    """``evaluate(u, jacobian) -> (r, J | None, r_by_trial)`` of a ``FitProblem`` in its recipe's Jacobian mode."""
+    return lambda u, jacobian: pb.evaluate(u, "recipe" if jacobian else None)
+
+
+def fit_levenberg_marquardt(pb, cfg, u: np.ndarray, r: np.ndarray, J: np.ndarray, r_t, *, iterations: int,
+                            **kw) -> OptimizerState:
+    """:func:`levenberg_marquardt` with the recipe ``cfg``'s settings and guard on ``pb``'s objective.
+
+    ``aux`` of the result is the residual by trial (``r_t``).  Keywords as there.
+    """
+    return levenberg_marquardt(problem_objective(pb), u, r, J, r_t, fit_options(cfg, iterations),
+                               guard=jacobian_guard(pb, cfg), **kw)
+
+
+def optax_minimize(evaluate, u: np.ndarray, r: np.ndarray, J: np.ndarray, aux, *, optimizer: str,
+                   learning_rate: float, iterations: int, tolerance: float, history: list,
+                   patience: int = OPTAX_PATIENCE, on_step=None) -> OptimizerState:
+    """optax's ``optimizer`` on the cost ``0.5 |r|^2`` with gradient ``J^T r``; keeps the best point.
+
+    ``evaluate(u, True) -> (r, J, aux)`` as for :func:`levenberg_marquardt`.  Stops after
+    ``iterations``, or when the best cost has not fallen by a relative ``tolerance`` in ``patience``
+    iterations (converged): a first-order method with a constant rate overshoots along stiff
+    directions, so its cost rises for a while between gains; or where the simulation diverges.  A
+    resumed fit restarts the optimiser's moments from zero (the checkpoint holds the point, not the
+    optimiser state).  ``on_step(state)`` after every step: ``state.u`` is the best point so far,
+    ``state.history[-1]`` the cost of the last step.  Returns the state at the best point.
+    """
+    import optax
+    opt = getattr(optax, optimizer)(learning_rate)
+    opt_state = opt.init(np.asarray(u))
+    best_cost = 0.5 * float(r @ r)
+    best = (u, r, J, aux)
+    st = OptimizerState(u, r, J, aux, learning_rate, history)
+    last_gain = 0
+    for it in range(iterations):
+        st.iterations = it + 1
+        updates, opt_state = opt.update(J.T @ r, opt_state, u)
+        u = np.asarray(optax.apply_updates(u, updates), float)
+        r, J, aux = evaluate(u, True)
+        cost = 0.5 * float(r @ r) if np.all(np.isfinite(r)) and np.all(np.isfinite(J)) else math.inf
+        if not math.isfinite(cost):
+            log.warning("optax step %d: the simulation diverged at the %s step; keeping the best point "
+                        "(lower learning_rate)", it + 1, optimizer)
+            st.stop = "diverged"
+            break
+        st.history.append(cost)
+        if cost < best_cost * (1 - tolerance):
+            last_gain = it
+        if cost < best_cost:
+            best_cost, best = cost, (u, r, J, aux)
+        st.u = best[0]
+        if on_step is not None:
+            on_step(st)
+        if it - last_gain >= patience:
+            st.converged, st.stop = True, "patience"
+            break
+    st.u, st.r, st.J, st.aux = best
+    return st

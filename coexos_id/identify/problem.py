@@ -1,0 +1,348 @@
+"""A fit set up: trials from a dataset, prepared and padded into one batch, the unknowns, the objective.
+
+:func:`build_problem` turns the trials and the recipe into a :class:`FitProblem`: the layout of
+the unknowns, the batch of prepared trials (references for the drives, weighted targets), the
+compiled residual and Jacobian functions, the start values, the bounds, the prior and the
+simulation settings.  ``FitProblem.evaluate`` is the whole objective.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import jax
+import numpy as np
+from scipy.signal import savgol_filter
+
+from coexos_id.identify import residuals
+from coexos_id.identify.config import (
+    COARSEST_RESOLVED_STEP_S,
+    DEVICE_PREFIXES,
+    DRIVE_FRICTION_LEFT_OUT,
+    DRIVE_PARAMETERS_BEHIND_SENSOR,
+    PARTICIPANT_PREFIXES,
+    FitConfig,
+    FitError,
+    select_names,
+)
+from coexos_id.model import params
+from coexos_id.physics.forces import Condition, SimConfig, default_sim_config
+from coexos_id.physics.sim import Simulator
+
+log = logging.getLogger(__package__)        # "coexos_id.identify"
+
+
+@dataclasses.dataclass(frozen=True)
+class RawTrial:
+    """A trial as loaded from a dataset: columns (SI) and what the manifest says about it."""
+    trial_id: str
+    participant: str
+    columns: dict
+    lock: np.ndarray       # (6,)
+    strapped: np.ndarray   # (2,)
+    experiment: str = ""
+    base: params.Params | None = None            # the participant's fixed parameters (None: the fit's base)
+    delays_s: tuple[float, float] = (0.0, 0.0)   # importer's estimates (draw-wire, torque): start values
+
+    def fixed_params(self, base: params.Params) -> params.Params:
+        """The parameters the fit holds for this trial: ``base``'s device, the participant's own set-up."""
+        return base if self.base is None else params.Params(base.device, self.base.participant)
+
+
+def raw_trials_from_dataset(ds) -> list[RawTrial]:
+    """Trials of a ``datasets.Dataset`` in the fit's form, with each participant's measured set-up."""
+    from coexos_id.data import trialio
+    out = []
+    bases = {p.id: p.base_params() for p in ds.manifest.participants}
+    for tr in ds.trials():
+        cols = {trialio.TIME: np.asarray(tr.time_s)}
+        for i, c in enumerate(trialio.ANGLES):
+            cols[c] = np.asarray(tr.angles_rad[:, i])
+        for i, c in enumerate(trialio.TORQUES):
+            cols[c] = np.asarray(tr.torques_nm[:, i])
+        for i, c in enumerate(trialio.DISPLACEMENTS):
+            cols[c] = np.asarray(tr.d_m[:, i])
+        cond = tr.info.condition()
+        delays = (tr.info.delay_of("d3_m"), tr.info.delay_of("torque_R2_nm"))
+        out.append(RawTrial(tr.info.id, tr.info.participant, cols, np.asarray(cond.lock), np.asarray(cond.strapped),
+                            tr.info.experiment, bases[tr.info.participant], delays))
+    return out
+
+
+def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Params,
+            feedforward: SimConfig | None = None, start_transient_s: float = 0.0,
+            ) -> tuple[residuals.TrialData, int]:
+    """Measured channels -> reference for the drives and weighted targets (NumPy, unpadded).
+
+    ``feedforward``: the fit's simulation settings; with it the drives' reference
+    carries the tracking-error feed-forward of ``residuals.drive_feedforward_basis`` so
+    that the simulated joints follow the measured angles instead of lagging them.
+    Samples before ``start_transient_s`` get zero weight.  Returns ``(trial, simulation steps)``.
+    """
+    c = raw.columns
+    t = np.asarray(c["time_s"], float)
+    t = t - t[0]
+    if t[-1] > max_trial_s:
+        raise FitError(f"trial {raw.trial_id}: {t[-1]:.1f} s is longer than max_trial_s = {max_trial_s} s; "
+                       "cut it or raise the limit in the fit config")
+    angles = np.stack([c[f"angle_R{i}_rad"] for i in range(1, 6)], axis=1)
+    n_sim = int(np.floor(t[-1] / sim.dt)) + 1
+    n_sim -= n_sim % sim.substeps
+    t_sim = np.arange(n_sim) * sim.dt
+    q = np.stack([np.interp(t_sim, t, angles[:, j]) for j in range(5)], axis=1)
+    # The encoders are quantised: smooth before differentiating (window ~50 ms, cubic).
+    win = max(5, int(round(0.05 / sim.dt)) | 1)
+    q_raw = q
+    q = savgol_filter(q_raw, win, 3, axis=0, mode="interp")
+    qd = np.gradient(q, sim.dt, axis=0)
+    d = np.stack([c[k] for k in residuals.CHANNELS_D], axis=1)
+    tq = np.stack([c[k] for k in residuals.CHANNELS_T], axis=1)
+    fixed = raw.fixed_params(base)
+    ff_e = ff_ed = None
+    if feedforward is not None:
+        fixed = without_drive_friction(fixed)
+        qdd = savgol_filter(q_raw, win, 3, deriv=2, delta=sim.dt, axis=0, mode="interp")
+        tq_sim = np.stack([np.interp(t_sim, t, tq[:, j]) for j in range(5)], axis=1)
+        ff_e, ff_ed = residuals.drive_feedforward_basis(q, qd, qdd, tq_sim,
+                                                        np.asarray(fixed.device.drives.armature_kg_m2),
+                                                        feedforward, sim.dt)
+    weight = (t >= start_transient_s).astype(float)[:, None]
+    return residuals.TrialData(Condition(np.asarray(raw.lock, float), np.asarray(raw.strapped, float)), q, qd, t,
+                               d, tq, np.ones_like(d) * weight, np.ones_like(tq) * weight,
+                               jax.tree.map(np.asarray, fixed), ff_e, ff_ed), n_sim
+
+
+def without_drive_friction(p: params.Params) -> params.Params:
+    """``p`` with the drives' gear friction (``DRIVE_FRICTION_LEFT_OUT``) at zero: the fit's simulated drives.
+
+    The torque sensors read the drive torque after the gear friction, so the links move with what the
+    sensors measure whatever the friction is; the feed-forward reconstructs the PD torque from that
+    measurement.  Taking the friction out of both, rather than computing it once at the measured and
+    once at the simulated velocity, leaves nothing for the two to disagree on.
+    """
+    dr = p.device.drives
+    zeros = np.zeros_like(np.asarray(dr.coulomb_nm, float))
+    drives = dataclasses.replace(dr, coulomb_nm=zeros, stribeck_nm=zeros)
+    return dataclasses.replace(p, device=dataclasses.replace(p.device, drives=drives))
+
+
+def pad_batch(trials: list[residuals.TrialData], n_sims: list[int], cfg: FitConfig) -> residuals.TrialData:
+    """Pad every trial to the longest one (padding carries zero weight), weight by the noise levels, stack."""
+    n = max(n_sims)
+    m = max(tr.t_meas.size for tr in trials)
+    out = []
+    for tr in trials:
+        ps, pm = n - tr.q_ref.shape[0], m - tr.t_meas.size
+        q = np.concatenate([tr.q_ref, np.repeat(tr.q_ref[-1:], ps, 0)])
+        qd = np.concatenate([tr.qd_ref, np.zeros((ps, 5))])
+        pad = lambda a: np.concatenate([a, np.zeros((pm,) + a.shape[1:])])
+        t_meas = np.concatenate([tr.t_meas, np.full(pm, tr.t_meas[-1])])
+        ff = {}
+        if tr.ff_e is not None:     # past the end: no tracking error (the reference holds still)
+            ff = {"ff_e": np.concatenate([tr.ff_e, np.zeros((4, ps, 5))], 1),
+                  "ff_ed": np.concatenate([tr.ff_ed, np.zeros((4, ps, 5))], 1)}
+        out.append(residuals.TrialData(tr.cond, q, qd, t_meas, pad(tr.d_meas), pad(tr.t2_meas),
+                                       pad(tr.d_weight) / cfg.displacement_noise_m,
+                                       pad(tr.t_weight) / cfg.torque_noise_nm, tr.base, **ff))
+    return jax.tree.map(lambda *x: np.stack(x), *out)
+
+
+@dataclasses.dataclass
+class FitProblem:
+    """A fit set up: the layout, the padded trials, the compiled functions, the start and the prior.
+
+    ``evaluate`` is the whole objective: the weighted residuals of every trial, the prior's rows,
+    and (on request) their Jacobian with respect to the unconstrained unknowns ``u``.
+    """
+    layout: residuals.FitLayout
+    trials: list[RawTrial]
+    batch: residuals.TrialData
+    base: params.Params           # the fixed parameters (each participant's set-up from their trials)
+    first: dict                   # participant id -> one of their trials (its measured set-up)
+    u0: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    prior: residuals.GaussianPrior | None
+    residuals_fn: object
+    jacobians_fn: object
+    jacobian_mode: str            # as resolved (residuals.resolve_jacobian_mode)
+    fd_step: float
+    sim: Simulator
+    sim_config: SimConfig
+
+    def evaluate(self, u, jacobian: str | None = None):
+        """``(r, J, r_by_trial)``; ``jacobian``: None, ``"recipe"`` (the recipe's mode) or ``"fd"``."""
+        cols = [self.layout.trial_columns(i) for i in range(len(self.trials))]
+        U = np.stack([u[c] for c in cols])
+        r_t = np.asarray(self.residuals_fn(U, self.batch))
+        J_t = None
+        if jacobian == "recipe":
+            J_t = np.asarray(self.jacobians_fn(U, self.batch))
+        elif jacobian == "fd":
+            J_t = residuals.central_differences(self.residuals_fn, U, self.batch, self.fd_step)
+        r, J = residuals.assemble(self.layout, r_t, J_t)
+        if self.prior is not None:
+            x = np.asarray(residuals.to_physical(u, self.lo, self.hi))
+            r = np.concatenate([r, self.prior.residual(x)])
+            if J is not None:
+                J = np.concatenate([J, self.prior.jacobian(np.asarray(residuals.dphys_du(u, self.lo, self.hi)))])
+        return r, J, r_t
+
+    def cost(self, u=None) -> float:
+        """Half the sum of squares of the objective (no Jacobian); at the start values by default."""
+        r = self.evaluate(self.u0 if u is None else u)[0]
+        return 0.5 * float(r @ r)
+
+    def with_fixed_shift(self, name: str, delta: float, mask=None) -> FitProblem:
+        """This problem with the fixed parameter ``name`` moved by ``delta`` (in the trials where ``mask``;
+        default all).  The fixed values are data of the batch, in its dtypes: nothing recompiles."""
+        mask = [True] * len(self.trials) if mask is None else mask
+        batch = self.batch
+        bases = [jax.tree.map(lambda a, k=k: np.asarray(a[k]), batch.base) for k in range(len(mask))]
+        bases = [params.with_values(b, (name,), np.array([params.to_flat(b)[name] + delta])) if m else b
+                 for b, m in zip(bases, mask)]
+        stacked = jax.tree.map(lambda old, *x: np.stack([np.asarray(v) for v in x]).astype(np.asarray(old).dtype),
+                               batch.base, *bases)
+        return dataclasses.replace(self, batch=dataclasses.replace(batch, base=stacked))
+
+    def params_by_participant(self, x: np.ndarray) -> dict[str, params.Params]:
+        """Each participant's complete parameter set at the physical values ``x`` of the unknowns."""
+        lay = self.layout
+        out = {}
+        for k, pid in enumerate(lay.participants):
+            p0 = lay.n_device + k * lay.n_participant
+            vals = {n: float(x[j]) for j, n in enumerate(lay.device_names)}
+            vals.update({n: float(x[p0 + j]) for j, n in enumerate(lay.participant_names)})
+            out[pid] = params.from_flat(vals, self.first[pid].fixed_params(self.base))
+        return out
+
+
+def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params | None = None,
+                  prior: params.Params | None = None, prior_std: dict[str, float] | None = None,
+                  participant_only: bool = False, sim: Simulator | None = None,
+                  u_start: np.ndarray | None = None, reuse: FitProblem | None = None) -> FitProblem:
+    """Everything the fit iterates on, from the trials and the recipe (arguments as ``run.run_fit``).
+
+    ``u_start``: start from these unconstrained values instead of the base's (a continued fit).
+    ``reuse``: a problem of the same trials and unknowns whose compiled functions, simulator and
+    simulation settings serve here too (the weights are data, so a reweighted problem needs no new
+    compile).
+    """
+    if not trials:
+        raise FitError("no trials to fit")
+    base = prior if prior is not None else (base or params.default_params())
+    layout = _layout(trials, cfg, participant_only)
+    if cfg.x64 != bool(jax.config.jax_enable_x64):
+        # The precision is a process setting; `coexos-id fit` sets it from the recipe before anything runs.
+        log.warning("the fit recipe asks for %s but JAX runs in %s: call coexos_id.jaxsetup.configure(x64=%s) "
+                    "before the first JAX computation (the command line does)",
+                    "float64" if cfg.x64 else "float32", "float64" if jax.config.jax_enable_x64 else "float32",
+                    cfg.x64)
+    sim = reuse.sim if reuse is not None else (sim or Simulator("right", "male", cfg.substeps,
+                                                                timestep=cfg.timestep_s))
+    sim_cfg = reuse.sim_config if reuse is not None else default_sim_config()
+    _check_recipe(cfg, layout, base, sim)
+    prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.drive_feedforward else None,
+                        cfg.start_transient_s) for t in trials]
+    batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
+    mode = residuals.resolve_jacobian_mode(cfg.jacobian)
+    if reuse is not None and reuse.layout == layout and reuse.jacobian_mode == mode:
+        residuals_fn, jacobians_fn = reuse.residuals_fn, reuse.jacobians_fn
+    else:
+        residuals_fn, jacobians_fn = residuals.make_batch_functions(sim, layout, sim_cfg, mode, cfg.fd_step)
+    first = {t.participant: t for t in reversed(trials)}
+    names = _global_names(layout)
+    x0 = _start_values(trials, layout, base, prior, first)
+    lo, hi = residuals.bounds(names)
+    u0 = residuals.to_unconstrained(x0, lo, hi) if u_start is None else np.asarray(u_start, float)
+    return FitProblem(layout, list(trials), batch, base, first, u0, lo, hi,
+                      _gaussian_prior(names, x0, prior_std, cfg), residuals_fn, jacobians_fn, mode, cfg.fd_step,
+                      sim, sim_cfg)
+
+
+def _layout(trials: list[RawTrial], cfg: FitConfig, participant_only: bool) -> residuals.FitLayout:
+    """The unknowns: the recipe's device (unless ``participant_only``) and participant names, the delays."""
+    device_names = () if participant_only else select_names(cfg.device, DEVICE_PREFIXES, "device")
+    part_names = select_names(cfg.participant, PARTICIPANT_PREFIXES, "participant")
+    ids = [t.trial_id for t in trials]
+    if len(set(ids)) != len(ids):
+        raise FitError(f"trial ids must be unique, got {ids}")
+    return residuals.FitLayout(device_names, part_names, tuple(dict.fromkeys(t.participant for t in trials)),
+                               residuals.OFFSET_NAMES if cfg.fit_offsets else (), tuple(ids),
+                               tuple(t.participant for t in trials))
+
+
+def _check_recipe(cfg: FitConfig, layout: residuals.FitLayout, base: params.Params, sim: Simulator) -> None:
+    """What the recipe asks that the model or the data refuse (FitError) or that deserves a warning."""
+    if sim.dt > COARSEST_RESOLVED_STEP_S * (1 + 1e-9):
+        log.warning("fit time step %.2g ms: above %.0f ms the sliders' stick-slip is not resolved (exact "
+                    "Jacobians explode, the cost is rough, d3 is off by ~1 mm; fit/README.md 'Time step')",
+                    sim.dt * 1e3, COARSEST_RESOLVED_STEP_S * 1e3)
+    hidden = [n for n in layout.device_names
+              if n.startswith("drives.") and n.endswith(DRIVE_PARAMETERS_BEHIND_SENSOR)]
+    left_out = [n for n in hidden if n.endswith(DRIVE_FRICTION_LEFT_OUT)]
+    if left_out and cfg.drive_feedforward:
+        raise FitError(f"{', '.join(left_out)}: with drive_feedforward the fit's drives carry no gear friction "
+                       "(it acts behind the output torque sensors, and the feed-forward supplies what the "
+                       "measured motion needed), so these cannot be fitted; drop them from the recipe's "
+                       "`device` list (identifying drive friction needs motor currents)")
+    if hidden and cfg.drive_feedforward:
+        log.warning("%s act between motor and output torque sensor: with drive_feedforward the simulated "
+                    "channels do not depend on them (not identifiable; their intervals will say so). "
+                    "Identifying drive friction needs motor currents.", ", ".join(hidden))
+    fitted = set(layout.device_names) | set(layout.participant_names)
+    known = params.to_flat(base)
+    for name, sd in cfg.consider:
+        if name not in known:
+            raise FitError(f"consider: unknown parameter {name!r} (`coexos-id params --list` lists the names)")
+        if name in fitted:
+            raise FitError(f"consider: {name} is fitted; only parameters held fixed can be considered")
+        if name.startswith("drives."):
+            raise FitError(f"consider: {name}: the drives' parameters enter the feed-forward built before the "
+                           "fit and cannot be considered")
+        if not sd > 0:
+            raise FitError(f"consider: {name}: the standard deviation must be > 0, got {sd}")
+    if not 0.0 <= cfg.start_transient_s < 1.0:
+        raise FitError(f"start_transient_s = {cfg.start_transient_s}: expected a few samples' worth, "
+                       "0 <= start_transient_s < 1 s")
+    if cfg.jacobian == "fd" and cfg.fd_step <= 0:
+        raise FitError("jacobian = 'fd' needs fd_step > 0 (the central-difference step, unconstrained units)")
+
+
+def _global_names(layout: residuals.FitLayout) -> list[str]:
+    """The flat name of every entry of ``u`` (``FitLayout.labels`` without the owners)."""
+    return ([*layout.device_names] + [n for _ in layout.participants for n in layout.participant_names]
+            + [n for _ in layout.trials for n in layout.trial_param_names])
+
+
+def _start_values(trials: list[RawTrial], layout: residuals.FitLayout, base: params.Params,
+                  prior: params.Params | None, first: dict) -> np.ndarray:
+    """Physical start values: the base (or prior) parameters, each participant's measured set-up, and the
+    importer's delay estimates for the offsets."""
+    x0 = [params.to_flat(base)[n] for n in layout.device_names]
+    for pid in layout.participants:
+        flat = params.to_flat(first[pid].fixed_params(base))
+        if prior is not None:
+            flat.update({k: v for k, v in params.to_flat(prior).items() if k.startswith(PARTICIPANT_PREFIXES)})
+        x0 += [flat[n] for n in layout.participant_names]
+    for t in trials:
+        x0 += [t.delays_s[residuals.OFFSET_NAMES.index(n)] for n in layout.trial_param_names]
+    return np.array(x0)
+
+
+def _gaussian_prior(names: list[str], x0: np.ndarray, prior_std: dict[str, float] | None,
+                    cfg: FitConfig) -> residuals.GaussianPrior | None:
+    """The prior around the start values: the cohort's spread per name (``prior_std``), else the recipe's
+    ``prior_relative_std`` of each value (of its typical scale where smaller); None without either."""
+    mean, std = np.full(x0.size, np.nan), np.full(x0.size, np.nan)
+    if prior_std:
+        for j, n in enumerate(names):
+            if prior_std.get(n):
+                mean[j], std[j] = x0[j], prior_std[n]
+    elif cfg.prior_relative_std > 0:
+        for j, n in enumerate(names):
+            if n not in residuals.OFFSET_NAMES:
+                mean[j] = x0[j]
+                std[j] = cfg.prior_relative_std * max(abs(x0[j]), params.specs_of([n])[0].scale)
+    return residuals.GaussianPrior(mean, std) if np.isfinite(mean).any() else None

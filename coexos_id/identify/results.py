@@ -1,0 +1,153 @@
+"""What a fit hands back and writes: :class:`FitResult`, params.json and its siblings, and ``--prior`` files.
+
+params.json (:func:`results_document`) is a complete parameter set with 95 % intervals, each
+participant's values, the cohort's mean and spread and the diagnostics; :func:`load_prior` reads
+the cohort's spread back as the prior of a new-patient fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from coexos_id import fileio
+from coexos_id.identify.config import FitConfig, FitError
+from coexos_id.identify.problem import RawTrial
+from coexos_id.identify.residuals import OFFSET_NAMES, FitLayout, TrialData, unit_of
+from coexos_id.model import paramfile, params, units
+
+
+@dataclasses.dataclass
+class FitResult:
+    layout: FitLayout
+    u: np.ndarray
+    x: np.ndarray
+    ci95: tuple[np.ndarray, np.ndarray]
+    cov_u: np.ndarray
+    correlation: np.ndarray
+    cost_history: list[float]
+    iterations: int
+    converged: bool
+    residual_rms: dict[str, float]
+    identifiability: list[dict]
+    singular_values: np.ndarray
+    wall_time_s: float
+    params_by_participant: dict[str, params.Params]
+    residuals_by_trial: np.ndarray
+    trials: list[RawTrial]
+    uncertainty: dict = dataclasses.field(default_factory=dict)   # how the intervals were made (see fit/README.md)
+
+
+def residual_rms(r_t: np.ndarray, batch: TrialData, cfg: FitConfig) -> dict[str, float]:
+    """RMS of the unweighted residuals per channel group over all trials (mm and N*m)."""
+    n_t, m = batch.t_meas.shape
+    rd = r_t[:, : m * 3].reshape(n_t, m, 3) * cfg.displacement_noise_m
+    rt = r_t[:, m * 3:].reshape(n_t, m, 5) * cfg.torque_noise_nm
+    wd = batch.d_weight > 0
+    wt = batch.t_weight > 0
+    out = {f"d{i + 1}_mm": float(np.sqrt(np.mean(rd[..., i][wd[..., i]] ** 2)) * 1e3) for i in range(3)}
+    out.update({f"T{i + 1}_nm": float(np.sqrt(np.mean(rt[..., i][wt[..., i]] ** 2))) for i in range(5)})
+    return out
+
+
+def results_document(result: FitResult, cfg: FitConfig) -> dict:
+    """params.json: a complete parameter set (device + cohort-mean participant values) with 95 % CIs.
+
+    ``parameters`` loads with ``paramfile.load`` (extra keys are ignored there).
+    ``participants`` holds each participant's fitted values and intervals, ``trials`` the channel
+    delays fitted per trial, ``cohort`` the mean and spread of every participant parameter (the
+    prior of the new-patient workflow, :func:`load_prior`), the rest is diagnostics.
+    """
+    lay = result.layout
+    lo, hi = result.ci95
+    labels = lay.labels()
+    entry = lambda name, j: {"value": float(result.x[j]), "unit": unit_of(name),
+                             "ci95": [float(lo[j]), float(hi[j])]}
+    per_part = {pid: {} for pid in lay.participants}
+    per_trial = {tid: {} for tid in lay.trials}
+    for j, lab in enumerate(labels):
+        if "/" in lab:
+            owner, name = lab.split("/", 1)
+            (per_trial if name in OFFSET_NAMES else per_part)[owner][name] = entry(name, j)
+    cohort = {}
+    for name in lay.participant_names:
+        vals = np.array([per_part[p][name]["value"] for p in lay.participants])
+        cohort[name] = {"mean": float(vals.mean()), "std": float(vals.std(ddof=1)) if vals.size > 1 else None,
+                        "unit": unit_of(name)}
+    first = result.params_by_participant[lay.participants[0]]
+    mean_values = {n: c["mean"] for n, c in cohort.items()}
+    complete = params.from_flat(mean_values, first) if len(lay.participants) > 1 else first
+    params_out = {n: {"value": v, "unit": units.unit_of(n)} for n, v in params.to_flat(complete).items()}
+    for j, lab in enumerate(labels):
+        if "/" not in lab:
+            params_out[lab] = entry(lab, j)
+    if len(lay.participants) == 1:
+        for name, e in per_part[lay.participants[0]].items():
+            params_out[name] = e
+    fitted = set(lay.device_names) | set(lay.participant_names)
+    for n, e in params_out.items():
+        e["fitted"] = n in fitted
+    return {
+        "format": params.FORMAT, "version": params.FORMAT_VERSION, "parameters": params_out,
+        "participants": per_part, "cohort": cohort, "trials": per_trial,
+        "diagnostics": {
+            "iterations": result.iterations, "converged": result.converged,
+            "cost_history": result.cost_history, "wall_time_s": result.wall_time_s,
+            "residual_rms": result.residual_rms, "trials": [t.trial_id for t in result.trials],
+            "uncertainty": result.uncertainty,
+            "identifiability": {"singular_values": [float(s) for s in result.singular_values],
+                                "weak_directions": result.identifiability},
+            "config": dataclasses.asdict(cfg),
+        },
+    }
+
+
+def write_results(result: FitResult, cfg: FitConfig, out_dir: Path, *, overwrite: bool = False) -> dict:
+    """Write params.json, one complete parameter file per participant, the fitted MJCF and the report."""
+    from coexos_id.identify import report
+    from coexos_id.model import build
+    out_dir = Path(out_dir)
+    target = out_dir / "params.json"
+    if target.exists() and not overwrite:
+        raise FileExistsError(f"{target} exists; pass --overwrite to replace it or choose another --out")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fileio.write_json_atomic(target, results_document(result, cfg))
+    paths = {"params": target}
+    for pid, p in result.params_by_participant.items():
+        f = out_dir / "participants" / f"{pid}.json"
+        paramfile.save(p, f, overwrite=True, extra={"participant": pid, "source": str(target)})
+        paths[f"participant {pid}"] = f
+    mjcf = out_dir / "fitted_scene.xml"
+    build.export_mjcf(paramfile.load(target), mjcf, overwrite=True)
+    paths["mjcf"] = mjcf
+    paths["report"] = report.write_report(result, cfg, out_dir / "report")
+    return paths
+
+
+def load_prior(path: Path | str) -> tuple[params.Params, dict[str, float]]:
+    """A ``--prior`` file (a cohort fit's params.json) -> (its parameters, {flat name: cohort std}).
+
+    The parameters are the start and the fixed device values of a new-patient fit; the cohort's
+    spread of each participant parameter (``cohort.NAME.std``, as :func:`results_document` writes
+    it), where there is one, is the width of its Gaussian prior.
+    """
+    path = Path(path)
+    p = paramfile.load(path)
+    cohort = json.loads(path.read_text()).get("cohort", {})
+    if not isinstance(cohort, dict) or not all(isinstance(c, dict) for c in cohort.values()):
+        raise FitError(f"{path}: 'cohort' must map parameter names to {{'mean', 'std', 'unit'}} (as "
+                       "`coexos-id fit` writes it); remove it to use the parameters without a prior")
+    std = {}
+    for n, c in cohort.items():
+        v = c.get("std")
+        if v is None:
+            continue
+        if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise FitError(f"{path}: cohort.{n}.std must be a non-negative number, got {v!r}")
+        if v > 0:
+            std[n] = float(v)
+    return p, std
