@@ -41,14 +41,14 @@ def truth_of(pid: str, path: Path = TRUTH) -> dict[str, float]:
 
 def compare(result, truth: dict[str, float], start: dict[str, float] | None = None) -> list[dict]:
     """One row per fitted entry: start, fitted, 95 % interval, truth and whether the interval holds it."""
-    from coexos_id.model import params
+    from coexos_id.model import units
     lo, hi = result.ci95
     rows = []
     for j, lab in enumerate(result.layout.labels()):
         name = lab.split("/")[-1]
         tv = truth.get(name)
         s = (start or {}).get(name, float("nan"))
-        row = {"label": lab, "name": name, "unit": "s" if name.startswith("offset.") else params.unit_of(name),
+        row = {"label": lab, "name": name, "unit": "s" if name.startswith("offset.") else units.unit_of(name),
                "start": float(s), "fitted": float(result.x[j]), "ci95": [float(lo[j]), float(hi[j])],
                "truth": None if tv is None else float(tv),
                "covered": None if tv is None else bool(lo[j] <= tv <= hi[j])}
@@ -82,7 +82,7 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
     from coexos_id.data import datasets
     from coexos_id.identify import config, problem, results
     from coexos_id.identify.run import run_fit
-    from coexos_id.model import params
+    from coexos_id.model import params, units
     logging.basicConfig(level=logging.WARNING, format="      %(message)s")
     logging.getLogger("coexos_id").setLevel(logging.INFO)      # the fit's iterations, not the bus chatter
     stages["start-up (imports)"] = time.perf_counter() - t_start
@@ -109,7 +109,7 @@ def run(out: Path, participant: str | None = None, control_s: float = 10.0) -> i
           f"(--prior {PRIOR.relative_to(ROOT)}) ...", flush=True)
     dev = params.to_flat(prior)
     for n in ("sliders.P3.stiffness_n_per_m", "sliders.P3.coulomb_n"):
-        print(f"      bench: {n} = {dev[n]:.4g} {params.unit_of(n)} (truth {truth[n]:.4g})")
+        print(f"      bench: {n} = {dev[n]:.4g} {units.unit_of(n)} (truth {truth[n]:.4g})")
     result = run_fit(trials, cfg, prior=prior, prior_std=prior_std, participant_only=True,
                      checkpoint=out / "fit" / "checkpoint.json")
     stages["fit (compile included)"] = time.perf_counter() - t0
@@ -148,7 +148,7 @@ def _print_kinematics() -> None:
 
 def _print_fit(result, cfg, rows: list[dict]) -> None:
     """Stage 2's summary: convergence, the fitted values against the truth, what the intervals carry."""
-    from coexos_id.model import params
+    from coexos_id.model import units
     print(f"      {result.iterations} iterations in {result.wall_time_s:.0f} s; residual RMS d3 "
           f"{result.residual_rms['d3_mm']:.2f} mm, T2 {result.residual_rms['T2_nm']:.2f} N*m")
     print(format_table(rows, indent="      "))
@@ -156,7 +156,7 @@ def _print_fit(result, cfg, rows: list[dict]) -> None:
     print(f"      the truth lies in the 95 % interval for {sum(r['covered'] for r in held)} of {len(held)} parameters")
     considered = result.uncertainty.get("considered", {}).get("parameters", {})
     if considered:
-        listed = ", ".join(f"{k.split('/')[-1]} {v:g} {params.unit_of(k.split('/')[-1])}" for k, v in considered.items())
+        listed = ", ".join(f"{k.split('/')[-1]} {v:g} {units.unit_of(k.split('/')[-1])}" for k, v in considered.items())
         print("      (the intervals carry the measurement error of the participant's set-up, the recipe's\n"
               f"      [fit.consider], by refits of at most {cfg.consider_iterations} iterations:\n      {listed};\n"
               "      they hold given the bench-calibrated device: see benchmarks/demo/README.md)")

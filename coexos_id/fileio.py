@@ -58,13 +58,13 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], None], *, fsyn
     return path
 
 
-def write_json_atomic(path: str | os.PathLike, doc: dict) -> Path:
+def write_json_atomic(path: str | os.PathLike, doc: dict, *, fsync: bool = False) -> Path:
     """Write ``doc`` as indented JSON (with a final newline) through :func:`write_atomic`."""
     def write(tmp: Path) -> None:
         with open(tmp, "w") as f:
             json.dump(doc, f, indent=2)
             f.write("\n")
-    return write_atomic(path, write)
+    return write_atomic(path, write, fsync=fsync)
 
 
 # ---------------------------------------------------------------------------

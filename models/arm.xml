@@ -1,7 +1,7 @@
 <!--
   Right human arm of the paper's mean participant (177 cm, 72 kg), de Leva (1996) male table.
   The GH centre translates on three slides driven by the shoulder-girdle model (Eq. 5, explicit
-  force in coexos_id/physics.py); the shoulder is a ball joint whose elevation
+  force in coexos_id/physics/forces.py); the shoulder is a ball joint whose elevation
   (angle of the humerus from the downward vertical) drives the girdle.  Numbers are derived in README.md; coexos_id.model rewrites the segment values
   for every participant from coexos_id.anthropometry.
 -->

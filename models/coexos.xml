@@ -4,7 +4,7 @@
   World frame: origin at the participant's GH centre at phi = 0 (arm hanging), x lateral,
   y anterior, z up.  Every number is derived in README.md; SI units; angles in radians.
   Joint ranges are stored for reference; limits are NOT enforced by MuJoCo (limited="false"):
-  end stops are explicit smooth forces in coexos_id/physics.py, so the step has no constraint solver.
+  end stops are explicit smooth forces in coexos_id/physics/forces.py, so the step has no constraint solver.
 -->
 <mujoco model="coexos">
   <compiler angle="radian" inertiafromgeom="false" autolimits="false"/>

@@ -1,6 +1,6 @@
 <!-- Co-Exos worn by the right arm: the exoskeleton and the arm, joined at the cuffs by the
      tissue model (explicit forces between the sites ua_cuff_exo/ua_strap and fa_cuff_exo/fa_strap,
-     coexos_id/physics.py).  No equality constraints, no limits, no contacts. -->
+     coexos_id/physics/forces.py).  No equality constraints, no limits, no contacts. -->
 <mujoco model="coexos_scene">
   <include file="coexos.xml"/>
   <include file="arm.xml"/>

@@ -17,7 +17,7 @@ import pytest
 from coexos_id.cli import main as cli
 from coexos_id.data import align, cohort, datasets, population, trialio
 from coexos_id.experiments import sensors
-from coexos_id.model import params
+from coexos_id.model import params, units
 
 BUNDLED = Path(__file__).resolve().parent.parent / "datasets" / "bundled"
 SHORT = dict(protocol=(cohort.TrialPlan("I_p90", "I", plane_deg=90.0),
@@ -141,7 +141,7 @@ def test_truth_file_layout_and_loading(cohorts):
     entries = doc["participants"]["P01"]["parameters"]
     assert list(entries) == population.participant_names()
     for n, e in {**doc["device"]["parameters"], **entries}.items():
-        assert e["unit"] == params.unit_of(n) and math.isfinite(e["value"])
+        assert e["unit"] == units.unit_of(n) and math.isfinite(e["value"])
     truth = cohort.load_truth(a.truth)
     flat = params.to_flat(truth["P01"])
     for n, e in entries.items():

@@ -95,7 +95,8 @@ from coexos_id.control.loop import ControlLoop, LoopConfig
 from coexos_id.control.modes import ControlLaw
 from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
 from coexos_id.control.safety import EStopInput, SafetyLayer
-from coexos_id.control.sim import LightPlant, SimDevice
+from coexos_id.control.sim.device import SimDevice
+from coexos_id.control.sim.plant import LightPlant
 with open(sys.argv[1], "rb") as f:
     model, q0 = pickle.load(f)
 prof = load_profile(DEFAULT_PROFILE, real_bus=False)
@@ -144,7 +145,10 @@ def test_session_writes_a_trial_that_equals_the_loop_and_the_plant(watched, fast
     cols, meta = trialio.read_trial(res.out_dir / "trial.parquet")
     assert meta["control_mode"] == "passive" and meta["experiment"] == "IV" and meta["locked"] == []
     assert set(trialio.REQUIRED) <= set(cols)
-    # angles of the trial = what the loop saw, sample by sample (same SYNCs, same decoding)
+    # angles of the trial = what the loop saw, sample by sample (same SYNCs, same decoding).  On a
+    # loaded machine a drive's TPDO can reach the bus log after the next SYNC; the importer then files it
+    # under that SYNC (a TPDO carries no SYNC counter), so such a sample may hold the value of the cycle
+    # beside it -- never anything else: every sample equals the loop's at k, k-1 or k+1, and almost all at k.
     r = res.run
     q_loop, fresh = r.columns("q", "_rad"), r.column("fresh") > 0
     k0 = int(np.argmax(fresh))                 # the trial starts at the first SYNC with every TPDO
@@ -152,7 +156,13 @@ def test_session_writes_a_trial_that_equals_the_loop_and_the_plant(watched, fast
     ok = fresh[k0:k0 + n]
     assert ok.mean() > 0.99
     for i, j in enumerate(names.ACTIVE_JOINTS):
-        np.testing.assert_allclose(cols[f"angle_{j}_rad"][ok], q_loop[k0:k0 + n][ok, i], atol=1e-12, err_msg=j)
+        trial, loop = cols[f"angle_{j}_rad"][ok], q_loop[k0:k0 + n][ok, i]
+        rows = np.arange(k0, k0 + n)[ok]
+        near = [np.isclose(trial, q_loop[np.clip(rows + s, 0, len(q_loop) - 1), i], rtol=0, atol=1e-12)
+                for s in (0, -1, 1)]
+        assert np.logical_or.reduce(near).all(), j
+        assert near[0].mean() > 0.97, (j, near[0].mean())
+        assert np.abs(trial - loop).max() < 1e-3, j            # a neighbouring cycle: a few encoder counts
     # the draw-wire sensors show the released P3 moving with the elevation, as in the plant
     dev = res.device.arrays()
     assert np.ptp(cols["d3_m"]) > 2e-3

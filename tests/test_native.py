@@ -305,18 +305,29 @@ def test_view_bad_input_is_one_line(capsys, argv, msg):
 
 
 def test_view_window_loop_keeps_to_real_time(monkeypatch, default_params):
-    """The window's loop (with a stand-in for mujoco.viewer.launch_passive): it steps the trial under
-    the viewer's lock, syncs every frame, and never runs ahead of the wall clock."""
-    import time
-
+    """The window's loop (a stand-in for mujoco.viewer.launch_passive, a simulated clock): it steps the
+    trial under the viewer's lock, syncs every frame, and keeps simulated time within one frame and one
+    step behind the clock, never ahead of it."""
     import mujoco.viewer
 
     from coexos_id.cli import view
     from coexos_id.experiments import protocol
 
+    class Clock:
+        t = 100.0
+
+        def __call__(self):
+            return self.t
+
+        def sleep(self, s):
+            self.t += s
+
+    clock, frames = Clock(), 30
+    lag = []
+
     class FakeViewer:
         def __init__(self, m, d):
-            self.d, self.frames, self.until = d, 0, time.perf_counter() + 0.4
+            self.d, self.frames, self.start = d, 0, clock()
 
         def __enter__(self):
             return self
@@ -325,20 +336,43 @@ def test_view_window_loop_keeps_to_real_time(monkeypatch, default_params):
             return False
 
         def is_running(self):
-            return time.perf_counter() < self.until
+            return self.frames < frames
 
         def lock(self):
             return contextlib.nullcontext()
 
         def sync(self):
             self.frames += 1
+            lag.append((clock() - self.start) - player.steps * player.dt)
 
     made = []
     monkeypatch.setattr(mujoco.viewer, "launch_passive", lambda m, d: made.append(FakeViewer(m, d)) or made[-1])
     player = view.Player(protocol.experiment("III", speed_deg_s=60.0, settle_s=0.05), default_params)
-    t0 = time.perf_counter()
-    line = player.run_viewer()
-    wall = time.perf_counter() - t0
-    assert made[0].frames > 3 and made[0].d is player.d
-    assert 0 < player.steps * player.dt <= wall + view.FRAME_S and np.isfinite(player.d.qpos).all()
+    line = player.run_viewer(clock=clock, sleep=clock.sleep)
+    assert made[0].frames == frames and made[0].d is player.d
+    assert all(-1e-12 <= x <= view.FRAME_S + player.dt for x in lag), lag
+    assert abs(player.steps * player.dt - (frames - 1) * view.FRAME_S) <= player.dt   # the clock's time, stepped
+    assert np.isfinite(player.d.qpos).all()
     assert line.startswith(f"simulated {player.steps * player.dt:.3f} s in {player.steps} steps")
+
+
+def test_plugin_refuses_models_it_cannot_step():
+    """The implicit slope lives on d->M's diagonal, which only Euler's damping solve reads: the plugin
+    refuses (a Python exception, not a wrong result) another integrator, Euler's damping disabled after
+    the data were made, and a layout whose ids do not fit the model."""
+    m = native.native_model("right")
+    m.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    with pytest.raises(mujoco.FatalError, match="Euler integrator"):
+        mujoco.MjData(m)
+
+    m = native.native_model("right")
+    d = mujoco.MjData(m)
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    with pytest.raises(mujoco.FatalError, match="implicit damping"):
+        mujoco.mj_step(m, d)
+
+    m = native.native_model("right")
+    adr = m.numeric_adr[m.numeric(native.LAYOUT_FIELD).id] + native.model_layout()["QREF_ACTUATORS"].start
+    m.numeric_data[adr] = m.nu + 3
+    with pytest.raises(mujoco.FatalError, match="actuator id of coexos_layout is out of range"):
+        mujoco.MjData(m)

@@ -7,16 +7,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coexos_id.model import paramfile, params
+from coexos_id.model import paramfile, params, units
 
 
 def test_flat_names_are_unique_and_carry_units(default_params):
     names = params.flat_names(default_params)
     assert len(names) == len(set(names))
-    assert "sliders.P3.stiffness_n_per_m" in names and params.unit_of("sliders.P3.stiffness_n_per_m") == "N/m"
-    assert params.unit_of("drives.R2.viscous_nm_s_per_rad") == "N*m*s/rad"
-    assert params.unit_of("tissue.upper_arm.hysteresis_500um_n_per_m") == "N/m"
-    assert all(params.unit_of(n) for n in names)
+    assert "sliders.P3.stiffness_n_per_m" in names and units.unit_of("sliders.P3.stiffness_n_per_m") == "N/m"
+    assert units.unit_of("drives.R2.viscous_nm_s_per_rad") == "N*m*s/rad"
+    assert units.unit_of("tissue.upper_arm.hysteresis_500um_n_per_m") == "N/m"
+    assert all(units.unit_of(n) for n in names)
 
 
 def test_flat_roundtrip(default_params):
@@ -44,7 +44,7 @@ def test_save_load_roundtrip(tmp_path, default_params):
 
 def _write(tmp_path, mutate):
     flat = params.to_flat(params.default_params())
-    doc = {"parameters": {n: {"value": v, "unit": params.unit_of(n)} for n, v in flat.items()}}
+    doc = {"parameters": {n: {"value": v, "unit": units.unit_of(n)} for n, v in flat.items()}}
     mutate(doc["parameters"])
     f = tmp_path / "bad.json"
     f.write_text(json.dumps(doc))

@@ -9,6 +9,11 @@ What runs, all on the same machine in the same run:
 * **C MuJoCo, bare MJCF** -- ``mujoco.rollout`` on all CPU cores from the same initial
   state, zero control.  It runs *none* of our explicit physics (``mujoco.rollout`` cannot
   call Python forces), so it is an upper bound for C, not a like-for-like peer.
+* **Native engine** -- ``mujoco.rollout`` on all CPU cores of the scene with the C plugin
+  (``coexos_id/physics/native/``): the full coexos physics, one model per sample with the
+  sweep design's parameters written in (``write_native_params``, no recompilation; the time
+  to write them is printed apart), Experiment III's reference as the controls.  The
+  like-for-like C peer of the MJX program (``--skip-native`` to leave it out).
 
 Also printed: memory per batch size (the compiled program's own figure per device, from
 ``memory_analysis``, and the process peak: ``memory_stats()["peak_bytes_in_use"]`` on a
@@ -71,18 +76,75 @@ memory_fraction = 0.9
 
 
 def print_batches(rows, c_rate, steps_per_sample) -> None:
-    print(f"\n{steps_per_sample} simulation steps (1 ms) per sample; MJX runs the full coexos physics, "
-          f"C runs the bare MJCF")
+    print(f"\n{steps_per_sample} simulation steps (1 ms) per sample; MJX and the native engine run the full "
+          f"coexos physics, C runs the bare MJCF")
     print(f"{'runner':48s} {'batch':>6s} {'steps/s':>13s} {'vs C':>7s} {'compile s':>9s} "
           f"{'program MiB/dev':>15s} {'estimate MiB/dev':>16s} {'peak MiB':>9s}")
     for r in rows:
-        ratio = r["steps_s"] / c_rate[r["batch"]] if r["batch"] in c_rate and r["runner"].startswith("MJX") else None
+        ratio = (r["steps_s"] / c_rate[r["batch"]] if r["batch"] in c_rate and not r["runner"].startswith("C ")
+                 else None)
         extra = (f"{r['compile_s']:9.1f} {r['program_mib']:15.1f} {r['estimate_mib']:16.1f} {r['peak_mib']:9.0f}"
                  if "compile_s" in r else "")
         ratio_s = f"{ratio:7.2f}" if ratio else ""
         print(f"{r['runner']:48s} {r['batch']:6d} {r['steps_s']:13,.0f} {ratio_s:>7s} {extra}")
     if any("peak_kind" in r for r in rows):
         print(f"(peak MiB: {next(r['peak_kind'] for r in rows if 'peak_kind' in r)}, cumulative over the run)")
+
+
+def native_rows(args, sim, n_steps: int, config, c_rate: dict) -> list[dict]:
+    """The native engine (C plugin, full physics) on ``--c-threads`` threads, one model per sample."""
+    import mujoco
+    import numpy as np
+    from mujoco import rollout as c_rollout
+
+    from coexos_id.experiments import protocol
+    from coexos_id.model import params
+    from coexos_id.physics.forces import default_sim_config
+    from coexos_id.physics.native import engine
+    from coexos_id.sweep import design
+
+    spec = protocol.experiment("III")
+    q, qd, _ = protocol.reference(spec, sim.dt)
+    q, qd = np.resize(q, (n_steps, 5)), np.resize(qd, (n_steps, 5))
+    u = engine.controls(q, qd)
+    base, cfg, cond = params.default_params(), default_sim_config(), spec.condition()
+    template = engine.native_model_for(sim)
+    z0 = engine.initial_state(template, np.asarray(sim.initial_qpos(q[0])))
+    datas = [mujoco.MjData(template) for _ in range(args.c_threads)]
+    rows = []
+    for b in sorted(args.batches):
+        sub = min(b, 1024)                  # bounded model lists and output arrays, as for the bare C rows
+        values = design.design(config(b))
+        names = config(b).names
+        t = time.perf_counter()
+        models = [engine.write_native_params(_copy(template),
+                                             params.with_values(base, names, values[i]), cond, cfg, sim.sex)
+                  for i in range(sub)]
+        write_s = (time.perf_counter() - t) / sub
+        init, ctrl = np.repeat(z0[None], sub, 0), np.repeat(u[None], sub, 0)
+
+        def run_native():
+            for start in range(0, b, sub):
+                k = min(sub, b - start)
+                c_rollout.rollout(models[:k], datas, init[:k], ctrl[:k])
+        run_native()
+        best = float("inf")
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            run_native()
+            best = min(best, time.perf_counter() - t)
+        rate = b * n_steps / best
+        rows.append(dict(runner=f"native engine, full physics, {args.c_threads} threads", batch=b, steps_s=rate,
+                         write_params_ms=1e3 * write_s))
+        ratio = f" ({rate / c_rate[b]:.2f} of bare C)" if b in c_rate else ""
+        print(f"  native batch {b}: {rate:,.0f} steps/s{ratio}; parameters written in {1e3 * write_s:.2f} ms "
+              f"per sample", flush=True)
+    return rows
+
+
+def _copy(m):
+    import copy
+    return copy.deepcopy(m)
 
 
 def main() -> None:
@@ -94,6 +156,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timed calls per batch (the best is reported)")
     ap.add_argument("--skip-c", action="store_true", help="skip the mujoco.rollout peer")
     ap.add_argument("--skip-mjx", action="store_true", help="skip the MJX batches (run only the C peer)")
+    ap.add_argument("--skip-native", action="store_true", help="skip the native engine (C plugin) rows")
     ap.add_argument("--c-threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--devices", type=int, nargs="*", default=None,
                     help="device counts for the scaling table (default 1, 2, 4, ... up to all; none: skip)")
@@ -216,6 +279,10 @@ def main() -> None:
             rows.append(dict(runner=f"C mujoco.rollout, bare MJCF, {args.c_threads} threads", batch=b,
                              steps_s=b * n_steps / best))
             print(f"  C batch {b}: {rows[-1]['steps_s']:,.0f} steps/s", flush=True)
+
+    if not (args.skip_c or args.skip_native):
+        rows += native_rows(args, sim, n_steps, config, c_rate={r["batch"]: r["steps_s"] for r in rows
+                                                                  if r["runner"].startswith("C ")})
 
     c_rate = {r["batch"]: r["steps_s"] for r in rows if r["runner"].startswith("C ")}
     if rows:

@@ -74,10 +74,10 @@ def run_kinematics(args) -> int:
 
 
 def run_params(args) -> int:
-    from coexos_id.model import paramfile, params
+    from coexos_id.model import paramfile, params, units
     if args.list:
         for n in params.flat_names():
-            print(f"{n}\t{params.unit_of(n)}")
+            print(f"{n}\t{units.unit_of(n)}")
         return 0
     if args.check:
         paramfile.load(args.check)

@@ -7,8 +7,9 @@ from pathlib import Path
 
 
 def register(sub) -> None:
-    from coexos_id.data import cohort, schema
+    from coexos_id.data import cohort
     from coexos_id.experiments import protocol
+    from coexos_id.model import names
 
     p = sub.add_parser("validate", help="check a dataset (manifest + trial files); lists every problem")
     p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset directory (holds manifest.json)")
@@ -34,8 +35,8 @@ def register(sub) -> None:
     p.add_argument("--align", action="store_true", help="shift streams whose delay was reliably estimated "
                    "(from a sync column) onto the encoders' clock")
     g = p.add_argument_group("a new participant (only if the manifest does not have it)")
-    g.add_argument("--side", choices=schema.SIDES)
-    g.add_argument("--sex", choices=schema.SEXES)
+    g.add_argument("--side", choices=names.SIDES)
+    g.add_argument("--sex", choices=names.SEXES)
     g.add_argument("--height", type=float, metavar="M", help="stature [m]")
     g.add_argument("--weight", type=float, metavar="KG", help="body mass [kg]")
     g.add_argument("--l0", type=float, metavar="M", help="|SG| at phi = 0 [m] (paper: 0.18)")

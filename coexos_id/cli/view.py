@@ -53,6 +53,7 @@ class Player:
         self.d = mujoco.MjData(self.m)
         mujoco.mj_setState(self.m, self.d, engine.initial_state(self.m, qpos0), engine.STATE_SPEC)
         mujoco.mj_forward(self.m, self.d)
+        self.tissue_slice = engine.sensor_slices(self.m)[1]
         self.steps = 0
         self.max_tissue_n = np.zeros(2)
 
@@ -67,7 +68,7 @@ class Player:
             d.ctrl[:] = self.ctrl[min(self.steps, last)]
             mj.mj_step(m, d)
             self.steps += 1
-            f = d.sensordata[5:11].reshape(2, 3)
+            f = d.sensordata[self.tissue_slice].reshape(2, 3)
             self.max_tissue_n = np.maximum(self.max_tissue_n, np.sqrt((f * f).sum(axis=1)))
         if not np.isfinite(d.qpos).all():
             raise FloatingPointError(f"the simulation diverged at t = {d.time:.3f} s (non-finite state); "
@@ -85,13 +86,15 @@ class Player:
         self.step(round(seconds / self.dt))
         return self.summary(time.perf_counter() - t0)
 
-    def run_viewer(self) -> str:
+    def run_viewer(self, clock=time.perf_counter, sleep=time.sleep) -> str:
+        """Play the trial in ``mujoco.viewer`` in real time by ``clock`` (frames of FRAME_S; a lag
+        beyond MAX_CATCH_UP_S is dropped, not caught up)."""
         import mujoco.viewer
-        t0 = time.perf_counter()
+        t0 = clock()
         with mujoco.viewer.launch_passive(self.m, self.d) as v:
-            start = time.perf_counter()
+            start = clock()
             while v.is_running():
-                frame = time.perf_counter()
+                frame = clock()
                 behind = (frame - start) - self.steps * self.dt
                 n = int(min(behind, MAX_CATCH_UP_S) / self.dt)
                 if behind > MAX_CATCH_UP_S:        # fell behind (window dragged, slow machine): drop it
@@ -99,8 +102,8 @@ class Player:
                 with v.lock():
                     self.step(max(n, 0))
                 v.sync()
-                time.sleep(max(0.0, FRAME_S - (time.perf_counter() - frame)))
-        return self.summary(time.perf_counter() - t0)
+                sleep(max(0.0, FRAME_S - (clock() - frame)))
+        return self.summary(clock() - t0)
 
 
 def _has_display() -> bool:
@@ -117,14 +120,21 @@ def run_view(args) -> int:
     if args.headless is None and not _has_display():
         raise UserError("no display to open the viewer on (DISPLAY is not set); "
                         "pass --headless SECONDS to step the trial without a window")
+    from coexos_id.physics.native.library import LibraryError
     spec, p = trial_from_args(args)
-    player = Player(spec, p, side=args.side)
+    try:
+        player = Player(spec, p, side=args.side)
+    except LibraryError as e:
+        raise UserError(str(e)) from None
     what = (f"Experiment {spec.experiment} ({args.side} arm, plane {spec.plane_deg:g} deg, elbow "
             f"{spec.elbow_deg:g} deg, locked {list(spec.locked) or 'none'}, strapped {list(spec.strapped)}; "
             f"trial {player.trial_s:.1f} s)")
-    if args.headless is not None:
-        print(f"view --headless: {what}: {player.run_headless(args.headless)}")
-        return 0
-    print(f"viewing {what}; close the window to stop ...", file=sys.stderr)
-    print(f"view: {what}: {player.run_viewer()}")
+    try:
+        if args.headless is not None:
+            print(f"view --headless: {what}: {player.run_headless(args.headless)}")
+            return 0
+        print(f"viewing {what}; close the window to stop ...", file=sys.stderr)
+        print(f"view: {what}: {player.run_viewer()}")
+    except FloatingPointError as e:
+        raise UserError(str(e)) from None
     return 0

@@ -45,7 +45,6 @@ from coexos_id.data.population import (
 )
 from coexos_id.data.schema import (
     PROTOCOL_FIELDS,
-    SIDES,
     Manifest,
     StreamInfo,
     TrialInfo,
@@ -118,8 +117,8 @@ class CohortConfig:
             raise ValueError(f"sample_rate_hz = {self.sample_rate_hz}: the simulation logs at 1 kHz; give 1-1000 Hz")
         if not 0.0 <= self.female_fraction <= 1.0:
             raise ValueError("female_fraction must be in [0, 1]")
-        if self.side not in SIDES:
-            raise ValueError(f"side must be one of {SIDES}")
+        if self.side not in names.SIDES:
+            raise ValueError(f"side must be one of {names.SIDES}")
         if not self.protocol:
             raise ValueError("the protocol has no trials")
 
@@ -316,8 +315,8 @@ def _file_meta(info: TrialInfo, m: DrawnParticipant, spec: protocol.TrialSpec, c
 
 
 def _entries(flat: dict[str, float]) -> dict:
-    from coexos_id.model import params
-    return {n: {"value": v, "unit": params.unit_of(n)} for n, v in flat.items()}
+    from coexos_id.model import units
+    return {n: {"value": v, "unit": units.unit_of(n)} for n, v in flat.items()}
 
 
 def _write_truth(path: Path, cfg: CohortConfig, device, members, trials) -> None:

@@ -119,7 +119,6 @@ class ColumnEntry:
     stream: str = dataclasses.field(default=DEFAULT_STREAM, metadata={"parse": _stream})
 
 
-ENTRY_KEYS = tuple(f.name for f in dataclasses.fields(ColumnEntry))
 
 
 @dataclasses.dataclass(frozen=True)

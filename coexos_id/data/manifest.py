@@ -26,8 +26,6 @@ from coexos_id.data.schema import (
     PARTICIPANT_OPTIONAL,
     PARTICIPANT_REQUIRED,
     PROTOCOL_FIELDS,
-    SEXES,
-    SIDES,
     STREAM_FIELDS,
     TRIAL_OPTIONAL,
     TRIAL_REQUIRED,
@@ -161,10 +159,10 @@ def parse_participant(entry: Any, loc: str, where: str) -> tuple[ParticipantInfo
         if key not in entry:
             problems.append(DatasetProblem(where, f"missing field {key!r}", loc))
     side, sex = entry.get("side"), entry.get("sex")
-    if "side" in entry and side not in SIDES:
-        problems.append(DatasetProblem(where, f"side {side!r} must be one of {SIDES}", f"{loc}.side"))
-    if "sex" in entry and sex not in SEXES:
-        problems.append(DatasetProblem(where, f"sex {sex!r} must be one of {SEXES} (selects de Leva's table)",
+    if "side" in entry and side not in names.SIDES:
+        problems.append(DatasetProblem(where, f"side {side!r} must be one of {names.SIDES}", f"{loc}.side"))
+    if "sex" in entry and sex not in names.SEXES:
+        problems.append(DatasetProblem(where, f"sex {sex!r} must be one of {names.SEXES} (selects de Leva's table)",
                                 f"{loc}.sex"))
     vals = {}
     if "height_m" in entry:

@@ -9,12 +9,9 @@ from __future__ import annotations
 import dataclasses
 import types
 
-from coexos_id.model import names
-
 MANIFEST = "manifest.json"
 FORMAT = "coexos-id/dataset"
 FORMAT_VERSION = 1
-SIDES, SEXES = names.SIDES, names.SEXES
 EXPERIMENTS = ("I", "II", "III", "IV")
 
 PARTICIPANT_REQUIRED = ("id", "side", "sex", "height_m", "weight_kg", "l0_m")

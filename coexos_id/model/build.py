@@ -29,7 +29,6 @@ from coexos_id.model.params import Params
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 SCENE_XML = MODELS_DIR / "scene.xml"
-SIDES = names.SIDES
 
 
 class ModelError(ValueError):
@@ -41,8 +40,8 @@ class ModelError(ValueError):
 
 def load_spec(side: str = "right", path: Path | str = SCENE_XML) -> mujoco.MjSpec:
     """The scene as an editable MjSpec; ``side="left"`` mirrors it about the sagittal plane."""
-    if side not in SIDES:
-        raise ValueError(f"side must be one of {SIDES}, got {side!r}")
+    if side not in names.SIDES:
+        raise ValueError(f"side must be one of {names.SIDES}, got {side!r}")
     spec = mujoco.MjSpec.from_file(str(path))
     if side == "left":
         mirror_spec(spec)
@@ -97,7 +96,7 @@ def check_mjx_supported(m: mujoco.MjModel) -> None:
     if not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT and (m.geom_contype.any() or m.geom_conaffinity.any()):
         problems.append("contacts are enabled")
     if m.jnt_stiffness.any():
-        problems.append("MJCF joint stiffness (write springs as explicit forces in physics.py)")
+        problems.append("MJCF joint stiffness (write springs as explicit forces in coexos_id/physics/forces.py)")
     stiffpoly = getattr(m, "jnt_stiffnesspoly", None)
     if stiffpoly is not None and np.any(stiffpoly):
         problems.append("polynomial joint stiffness (MJX ignores it)")
@@ -212,7 +211,7 @@ def field_updates(p: Params, sex: str = "male") -> list[tuple[str, str, jnp.ndar
     return up
 
 
-def element_index(m: mujoco.MjModel, field: str, name: str) -> int:
+def _element_index(m: mujoco.MjModel, field: str, name: str) -> int:
     """Row of the model array ``field`` (``body_*``, ``site_*`` or a dof field) for the element ``name``."""
     if field.startswith("body_"):
         return m.body(name).id
@@ -229,7 +228,7 @@ def apply(mx: mjx.Model, mj: mujoco.MjModel, p: Params, sex: str = "male") -> mj
     ups = field_updates(p, sex)
     fields: dict[str, jnp.ndarray] = {}
     for field, name, value in ups:
-        i = element_index(mj, field, name)
+        i = _element_index(mj, field, name)
         arr = fields.get(field, getattr(mx, field))
         fields[field] = arr.at[i].set(jnp.asarray(value, dtype=arr.dtype))
     return mx.replace(**fields)
@@ -243,7 +242,7 @@ def apply_numpy(mj: mujoco.MjModel, p: Params, sex: str = "male") -> mujoco.MjMo
 def write_numpy(m: mujoco.MjModel, p: Params, sex: str = "male") -> mujoco.MjModel:
     """The same updates written into the C ``MjModel`` ``m`` in place (no recompilation); returns ``m``."""
     for field, name, value in field_updates(p, sex):
-        getattr(m, field)[element_index(m, field, name)] = np.asarray(value)
+        getattr(m, field)[_element_index(m, field, name)] = np.asarray(value)
     return m
 
 

@@ -233,7 +233,7 @@ def _check_size(sw: dict, design: str, axes: tuple[ParamAxis, ...], source: str)
 
 
 def _parse_parameters(table: dict, design: str, source: str, base_path: str | None) -> tuple[ParamAxis, ...]:
-    from coexos_id.model import paramfile, params
+    from coexos_id.model import paramfile, params, units
     if not table:
         raise _err(source, "parameters", 'no parameters to sweep; add e.g. '
                    '"sliders.P3.stiffness_n_per_m" = { range = [50.0, 600.0], unit = "N/m" }')
@@ -251,7 +251,7 @@ def _parse_parameters(table: dict, design: str, source: str, base_path: str | No
             hint = f" (did you mean {close}?)" if close else ""
             raise _err(source, where, f"unknown parameter{hint}; `coexos-id params --list` lists every name")
         if not isinstance(entry, dict):
-            raise _err(source, where, f'expected {{ range = [lo, hi], unit = "{params.unit_of(name)}" }} '
+            raise _err(source, where, f'expected {{ range = [lo, hi], unit = "{units.unit_of(name)}" }} '
                        f'or {{ values = [...], unit = "..." }}')
         kw, problems = fileio.check_table(entry, AxisEntry, where)
         if problems:

@@ -80,7 +80,8 @@ def write(path: Path, write_to: Callable[[Path], None]) -> None:
 
 
 def write_json(path: Path, doc: dict) -> None:
-    write(path, lambda t: t.write_text(json.dumps(doc, indent=2) + "\n"))
+    """A sweep's JSON file, atomically and fsynced."""
+    fileio.write_json_atomic(path, doc, fsync=True)
 
 
 def columns_of(cfg: SweepConfig) -> list[str]:

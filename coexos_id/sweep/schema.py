@@ -13,7 +13,6 @@ from coexos_id.model import names
 
 DESIGNS = ("grid", "lhs", "sobol")
 METRIC_GROUPS = ("d_max", "loop_area", "torque", "cuff_force", "range")
-SIDES, SEXES = names.SIDES, names.SEXES
 PHASES_HELP = "0 settle, 1 ramp, 2 hold, 3 elevation, 4 hold, 5 descent, 6 hold"
 
 
@@ -58,8 +57,8 @@ class SweepTable:
     n_samples: int | None = _field(None, min=1)
     seed: int = _field(0, min=0)
     base_params: str | None = None
-    side: str = _field("right", choices=SIDES)
-    sex: str = _field("male", choices=SEXES)
+    side: str = _field("right", choices=names.SIDES)
+    sex: str = _field("male", choices=names.SEXES)
     substeps: int = _field(10, min=1)
 
 

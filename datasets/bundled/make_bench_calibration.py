@@ -73,7 +73,7 @@ def population_sd(name: str, value: float) -> float | None:
 
 
 def build(truth_path: Path, seed: int = SEED) -> dict:
-    from coexos_id.model import params
+    from coexos_id.model import params, units
     truth = json.loads(truth_path.read_text())
     true_dev = {n: e["value"] for n, e in truth["device"]["parameters"].items()}
     rng = np.random.Generator(np.random.PCG64(seed))
@@ -90,7 +90,7 @@ def build(truth_path: Path, seed: int = SEED) -> dict:
             bench[n] = {"sd": sd_si, "method": how}
     p = params.from_flat(flat, defaults)     # checks bounds and units of every value
     for n, v in params.to_flat(p).items():
-        e = {"value": float(v), "unit": params.unit_of(n)}
+        e = {"value": float(v), "unit": units.unit_of(n)}
         if n in bench:
             e["sd"] = bench[n]["sd"]
             e["bench"] = bench[n]["method"]
@@ -100,7 +100,7 @@ def build(truth_path: Path, seed: int = SEED) -> dict:
         if n.startswith(("tissue.", "shoulder.")):
             sd = population_sd(n, float(v))
             if sd:
-                population[n] = {"mean": float(v), "std": float(sd), "unit": params.unit_of(n)}
+                population[n] = {"mean": float(v), "std": float(sd), "unit": units.unit_of(n)}
     return {
         "format": params.FORMAT, "version": params.FORMAT_VERSION,
         "description": ("Bench calibration of the bundled dataset's device (simulated: the generator's true "

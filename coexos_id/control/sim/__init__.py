@@ -10,14 +10,3 @@ node) on a python-can bus, in front of the C-MuJoCo plant of exoskeleton + arm.
 
 Importing any of these imports no JAX.
 """
-
-from coexos_id.control.sim.device import SimDevice  # noqa: F401
-from coexos_id.control.sim.faults import (  # noqa: F401
-    FAULT_KINDS,
-    MASTER_SIDE,
-    FaultSpec,
-    FaultyBus,
-    SyncClock,
-)
-from coexos_id.control.sim.hub import SocketcandHub  # noqa: F401
-from coexos_id.control.sim.plant import LightPlant, Participant, Plant  # noqa: F401

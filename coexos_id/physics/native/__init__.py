@@ -8,31 +8,9 @@ is compiled by the install (``pip install -e .``, ``setup.py``); a missing or st
 :class:`LibraryError` saying to re-run it.
 
 This module stays light (no JAX: mujoco imports it); the engine's functions (``native_model``,
-``write_native_params``, ``rollout``, ...) load ``engine`` on first use.
+``write_native_params``, ``rollout``, ...) are in ``coexos_id.physics.native.engine``.
 """
 
-from coexos_id.physics.native.library import (
-    PLUGIN_NAME,
-    LibraryError,
-    library_path,
-    register,
-)
+from coexos_id.physics.native.library import register
 
 register()
-
-__all__ = ["NSENSOR", "PLUGIN_NAME", "STATE_SPEC", "LibraryError", "controls", "initial_state",
-           "layout_vector", "library_path", "load", "native_model", "native_model_for", "native_spec",
-           "param_layout", "param_vector", "register", "rollout", "rollout_batch", "state_slices",
-           "trajectory_from", "write_native_params"]
-_ENGINE = frozenset(__all__) - {"PLUGIN_NAME", "LibraryError", "library_path", "register"}   # engine: loaded on first use
-
-
-def __getattr__(name):
-    if name in _ENGINE:
-        from coexos_id.physics.native import engine
-        return getattr(engine, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_ENGINE))

@@ -19,8 +19,15 @@
 // and h*S is added to the diagonal of this step's inertia d->M after the position stage has
 // factorized it, so MuJoCo's Euler integrator factorizes M + h*(dof_damping + S), the same matrix
 // as the reference's.  d->M is per-mjData and rebuilt by every position stage: thread-safe with a
-// shared const model.  Requirements (checked at init): Euler integrator, some dof_damping > 0
-// (otherwise Euler skips the implicit solve), no constraints (the solver would read d->M).
+// shared const model.  Requirements (checked at init, the first three at every step too; a breach
+// is an mju_error, a Python exception): Euler integrator with its implicit damping enabled, some
+// dof_damping > 0 (otherwise Euler skips the implicit solve), no constraints (the solver would read
+// d->M), and a coexos_layout whose ids are in range.
+//
+// Supported steppers: mj_step and mujoco.rollout (every stage runs each step).  The drives' PD force
+// reads d->ctrl inside the passive stage, which MuJoCo takes to depend on position and velocity
+// only: mj_stepSkip/mj_forwardSkip from the velocity stage and mjd_transitionFD's control columns
+// would not see a changed ctrl, so use central differences of whole rollouts instead.
 
 #include <math.h>
 #include <stdio.h>
@@ -141,15 +148,64 @@ typedef struct {
 static int find_numeric(const mjModel* m, const char* name, int size) {
   int id = mj_name2id(m, mjOBJ_NUMERIC, name);
   if (id < 0) {
-    mju_warning("coexos.physics: numeric field '%s' missing", name);
+    mju_error("coexos.physics: the model has no <custom><numeric name=\"%s\">: build it with "
+              "coexos_id.physics.native.engine.native_model (or models/scene_native.xml)", name);
     return -1;
   }
   if (m->numeric_size[id] != size) {
-    mju_warning("coexos.physics: numeric field '%s' has size %d, expected %d", name,
-                (int)m->numeric_size[id], size);
+    mju_error("coexos.physics: numeric field '%s' has size %d, expected %d: rebuild the model with this "
+              "version of coexos-id", name, (int)m->numeric_size[id], size);
     return -1;
   }
   return m->numeric_adr[id];
+}
+
+// Why the model cannot run this plugin's step, or NULL.  Cheap (O(nv)): checked at init and at every
+// step, since the model's options and damping can be changed after the data were made.  The implicit
+// friction slope is added to d->M's diagonal and only Euler's damping solve reads it there.
+static const char* unsupported_step(const mjModel* m) {
+  if (m->opt.integrator != mjINT_EULER) return "the model must use the Euler integrator";
+  if (m->opt.disableflags & mjDSBL_EULERDAMP)
+    return "Euler's implicit damping must stay enabled (disableflags has eulerdamp)";
+  if (m->opt.disableflags & mjDSBL_DAMPER) return "joint damping must stay enabled (disableflags has damper)";
+  int any_damping = 0;
+  for (int i = 0; i < m->nv; i++) any_damping |= m->dof_damping[i] > 0;
+  if (!any_damping) return "some dof_damping must be > 0 (Euler's implicit damping path)";
+  return NULL;
+}
+
+// Whether the model has anything for the constraint solver (which would read d->M).
+static int constrained(const mjModel* m) {
+  if (m->opt.disableflags & mjDSBL_CONSTRAINT) return 0;
+  int c = m->neq > 0;
+  for (int j = 0; j < m->njnt; j++) c |= m->jnt_limited[j];
+  for (int t = 0; t < m->ntendon; t++) c |= m->tendon_limited[t];
+  for (int i = 0; i < m->nv; i++) c |= m->dof_frictionloss[i] > 0;
+  if (!(m->opt.disableflags & mjDSBL_CONTACT)) {
+    for (int g = 0; g < m->ngeom; g++) c |= m->geom_contype[g] || m->geom_conaffinity[g];
+  }
+  return c;
+}
+
+// The ids of coexos_layout in range and of the right kind, or the first problem.
+static const char* bad_layout(const mjModel* m, const mjtNum* L) {
+  for (int i = 0; i < 5 + 6 + 3; i++) {
+    int j = (int)L[L_ACTIVE_JOINTS + i];     // active, passive and GH joints are consecutive fields
+    if (j < 0 || j >= m->njnt) return "a joint id of coexos_layout is out of range";
+    if (m->jnt_type[j] != mjJNT_HINGE && m->jnt_type[j] != mjJNT_SLIDE)
+      return "a joint of coexos_layout is not a hinge or a slider";
+  }
+  int b = (int)L[L_HUMERUS_BODY];
+  if (b < 0 || b >= m->nbody) return "the humerus body id of coexos_layout is out of range";
+  for (int i = 0; i < 4; i++) {
+    int s = (int)L[L_CUFF_SITES + i];
+    if (s < 0 || s >= m->nsite) return "a cuff site id of coexos_layout is out of range";
+  }
+  for (int i = 0; i < 10; i++) {
+    int a = (int)L[L_QREF_ACTUATORS + i];     // q_ref and qd_ref actuators are consecutive fields
+    if (a < 0 || a >= m->nu) return "an actuator id of coexos_layout is out of range";
+  }
+  return NULL;
 }
 
 static int coexos_nstate_cb(const mjModel* m, int instance) { return NSTATE; }
@@ -175,30 +231,23 @@ static void set_pointers(CoexosData* c, mjtNum* buf, const mjModel* m) {
 }
 
 static int coexos_init(const mjModel* m, mjData* d, int instance) {
-  if (m->opt.integrator != mjINT_EULER) {
-    mju_warning("coexos.physics: the model must use the Euler integrator");
+  const char* why = unsupported_step(m);
+  if (why) {
+    mju_error("coexos.physics: %s", why);
     return -1;
   }
-  int any_damping = 0;
-  for (int i = 0; i < m->nv; i++) any_damping |= m->dof_damping[i] > 0;
-  if (!any_damping) {
-    mju_warning("coexos.physics: some dof_damping must be > 0 (Euler's implicit damping path)");
-    return -1;
-  }
-  int constrained = m->neq > 0;
-  for (int j = 0; j < m->njnt; j++) constrained |= m->jnt_limited[j];
-  for (int t = 0; t < m->ntendon; t++) constrained |= m->tendon_limited[t];
-  for (int i = 0; i < m->nv; i++) constrained |= m->dof_frictionloss[i] > 0;
-  if (!(m->opt.disableflags & (mjDSBL_CONTACT | mjDSBL_CONSTRAINT))) {
-    for (int g = 0; g < m->ngeom; g++) constrained |= m->geom_contype[g] || m->geom_conaffinity[g];
-  }
-  if (constrained && !(m->opt.disableflags & mjDSBL_CONSTRAINT)) {
-    mju_warning("coexos.physics: the model must have no constraints (the solver would read d->M)");
+  if (constrained(m)) {
+    mju_error("coexos.physics: the model must have no constraints (the solver would read d->M)");
     return -1;
   }
   int padr = find_numeric(m, "coexos_params", NPARAM);
   int ladr = find_numeric(m, "coexos_layout", NLAYOUT);
   if (padr < 0 || ladr < 0) return -1;
+  why = bad_layout(m, m->numeric_data + ladr);
+  if (why) {
+    mju_error("coexos.physics: %s: rebuild the model with coexos_id.physics.native.engine.native_model", why);
+    return -1;
+  }
   int nv = m->nv;
   CoexosData* c = (CoexosData*)calloc(1, sizeof(CoexosData));
   if (!c) return -1;
@@ -450,6 +499,11 @@ static void compute_forces(const mjModel* m, mjData* d, CoexosData* c, const mjt
 }
 
 static void compute_passive(const mjModel* m, mjData* d, int instance) {
+  const char* why = unsupported_step(m);
+  if (why) {
+    mju_error("coexos.physics: %s", why);
+    return;
+  }
   CoexosData* c = (CoexosData*)d->plugin_data[instance];
   const mjtNum* state = d->plugin_state + m->plugin_stateadr[instance];
   compute_forces(m, d, c, state);

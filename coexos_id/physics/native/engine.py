@@ -11,7 +11,7 @@ writes the torque sensors and tissue forces into ``sensordata``; so a plain ``mu
   instance, two ``<custom><numeric>`` fields (``coexos_params``: every parameter,
   ``coexos_layout``: the ids the plugin reads), ten zero-gain ``general`` actuators whose controls
   are the references (``ctrl = [q_ref (5), qd_ref (5)]`` of R1-R5) and one plugin sensor of
-  :data:`NSENSOR` values (torque sensors R1-R5, then the tissue force per cuff in its frame).
+  11 values (torque sensors R1-R5, then the tissue force per cuff in its frame; :func:`sensor_slices`).
 * :func:`write_native_params` is the one function that writes a parameter set, condition and
   simulation config into such a model, in place and without recompiling (the MJCF-level fields of
   :func:`coexos_id.model.build.field_updates` plus the numeric block).
@@ -43,7 +43,6 @@ INSTANCE_NAME = "coexos"
 PARAMS_FIELD = "coexos_params"
 LAYOUT_FIELD = "coexos_layout"
 SENSOR_NAME = "coexos_sensors"
-NSENSOR = 11
 
 
 # ---------------------------------------------------------------------------
@@ -73,6 +72,16 @@ def param_layout() -> dict[str, slice]:
 def model_layout() -> dict[str, slice]:
     """Where each model id lives in the ``coexos_layout`` numeric field."""
     return _fields("layout")
+
+
+def sensor_slices(m: mujoco.MjModel) -> tuple[slice, slice]:
+    """Where the plugin's sensor puts the torque readings R1-R5 (5) and the tissue forces (2 x 3) in
+    ``sensordata``: after the model's other sensors, at the plugin sensor's address."""
+    adr, n = int(m.sensor(SENSOR_NAME).adr[0]), int(load().coexos_nsensor())
+    if n != 11 or int(m.sensor(SENSOR_NAME).dim[0]) != n:
+        raise ValueError(f"the plugin's sensor has {n} values, the model's {int(m.sensor(SENSOR_NAME).dim[0])}: "
+                         "rebuild the model with native_model")
+    return slice(adr, adr + 5), slice(adr + 5, adr + 11)
 
 
 def _size(layout: dict[str, slice]) -> int:
@@ -252,8 +261,9 @@ def trajectory_from(m, state0, states, sensordata, q_ref, substeps: int):
     dt = float(m.opt.timestep)
     s = before[idx]
     sens = sensordata[idx]
+    torque, tissue = sensor_slices(m)
     return Trajectory(np.arange(n_log) * dt * substeps, s[:, sl["qpos"]], s[:, sl["qvel"]],
-                      np.asarray(q_ref, float)[idx], sens[:, :5], sens[:, 5:11].reshape(n_log, 2, 3))
+                      np.asarray(q_ref, float)[idx], sens[:, torque], sens[:, tissue].reshape(n_log, 2, 3))
 
 
 def rollout(sim, p: Params, cond: Condition, q_ref, qd_ref, cfg: SimConfig, m: mujoco.MjModel | None = None):

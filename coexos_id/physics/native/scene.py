@@ -23,6 +23,7 @@ import sys
 
 import mujoco
 
+from coexos_id import fileio
 from coexos_id.model import build as model_lib
 from coexos_id.model import names
 from coexos_id.physics.native import engine
@@ -84,9 +85,7 @@ def main(argv=None) -> int:
         same = SCENE_NATIVE.exists() and SCENE_NATIVE.read_text() == xml
         print(f"{SCENE_NATIVE}: {'up to date' if same else 'STALE: run python -m coexos_id.physics.native.scene'}")
         return 0 if same else 1
-    tmp = SCENE_NATIVE.with_name(f".{SCENE_NATIVE.name}.tmp")
-    tmp.write_text(xml)
-    tmp.replace(SCENE_NATIVE)
+    fileio.write_atomic(SCENE_NATIVE, lambda tmp: tmp.write_text(xml))
     print(f"wrote {SCENE_NATIVE}")
     return 0
 

@@ -1,6 +1,6 @@
 """Steps/s of the native engine against the Python C-MuJoCo reference and bare C MuJoCo (not a test).
 
-    python -m coexos_id.physics.native.bench [--seconds 4] [--lanes 8] [--repeat 3]
+    python benchmarks/step_throughput/native.py [--seconds 4] [--lanes 8] [--repeat 3]
 
 Same trial (Experiment III, fast elevation) for every row; the best of ``--repeat`` runs.
 Rows: ``reference.rollout_c`` (JAX forces called from Python each step), the native plugin on 1
