@@ -30,7 +30,7 @@ def test_every_model_file_steps_2s_without_warning(xml):
     assert np.isfinite(d.qpos).all()
 
 
-@pytest.mark.parametrize("side", model.SIDES)
+@pytest.mark.parametrize("side", names.SIDES)
 def test_scene_with_physics_steps_2s_without_warning(side, sim_config, default_params):
     from coexos_id.physics.sim import Simulator
     sim = Simulator(side, substeps=5)
@@ -130,7 +130,7 @@ def _pin_model(xml):
     return pin.buildModelFromMJCF(f.name)
 
 
-@pytest.mark.parametrize("side", model.SIDES)
+@pytest.mark.parametrize("side", names.SIDES)
 def test_pinocchio_gravity_matches_mujoco(side, default_params):
     """Gravity torques of R1-R5 from Pinocchio (same MJCF) and MuJoCo agree to 1e-6 N*m at random poses."""
     xml = model.export_mjcf(default_params, side=side, source=model.MODELS_DIR / "coexos.xml")
