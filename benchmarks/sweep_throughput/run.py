@@ -91,6 +91,17 @@ def print_batches(rows, c_rate, steps_per_sample) -> None:
         print(f"(peak MiB: {next(r['peak_kind'] for r in rows if 'peak_kind' in r)}, cumulative over the run)")
 
 
+def best_of(fn, repeats: int) -> float:
+    """Wall time of ``fn()``: one untimed warm-up call, then the best of ``repeats`` timed calls [s]."""
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
 def native_rows(args, sim, n_steps: int, config, c_rate: dict) -> list[dict]:
     """The native engine (C plugin, full physics) on ``--c-threads`` threads, one model per sample."""
     import mujoco
@@ -127,12 +138,7 @@ def native_rows(args, sim, n_steps: int, config, c_rate: dict) -> list[dict]:
             for start in range(0, b, sub):
                 k = min(sub, b - start)
                 c_rollout.rollout(models[:k], datas, init[:k], ctrl[:k])
-        run_native()
-        best = float("inf")
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            run_native()
-            best = min(best, time.perf_counter() - t)
+        best = best_of(run_native, args.repeats)
         rate = b * n_steps / best
         rows.append(dict(runner=f"native engine, full physics, {args.c_threads} threads", batch=b, steps_s=rate,
                          write_params_ms=1e3 * write_s))
@@ -270,12 +276,7 @@ def main() -> None:
                 for start in range(0, b, sub):
                     k = min(sub, b - start)
                     c_rollout.rollout(m, datas, init[:k], nstep=n_steps)
-            run_c()
-            best = float("inf")
-            for _ in range(args.repeats):
-                t = time.perf_counter()
-                run_c()
-                best = min(best, time.perf_counter() - t)
+            best = best_of(run_c, args.repeats)
             rows.append(dict(runner=f"C mujoco.rollout, bare MJCF, {args.c_threads} threads", batch=b,
                              steps_s=b * n_steps / best))
             print(f"  C batch {b}: {rows[-1]['steps_s']:,.0f} steps/s", flush=True)
