@@ -47,11 +47,11 @@ def problem(sim, default_params, sim_config):
 
     f = jax.jit(outputs)
     jvp = jax.jit(lambda th, v: jax.jvp(outputs, (th,), (v,))[1])
-    return names, theta0, f, jvp
+    return names, theta0, f, jvp, (point, cond, q, qd)
 
 
 def test_forward_mode_matches_central_differences(problem, default_params):
-    names, theta0, f, jvp = problem
+    names, theta0, f, jvp, _ = problem
     scale = {n: s.scale for n, s in zip(names, params.specs_of(names, default_params))}
     worst = []
     for i, name in enumerate(names):
@@ -64,3 +64,34 @@ def test_forward_mode_matches_central_differences(problem, default_params):
         worst.append((rel, name))
     bad = [(r, n) for r, n in worst if not r < 1e-4]
     assert not bad, f"AD vs FD relative error >= 1e-4 for {sorted(bad, reverse=True)[:10]}"
+
+
+def test_native_central_differences_match_mjx_forward_mode(problem, sim, default_params, sim_config):
+    """The native engine's central differences (every perturbed set a lane of one mujoco.rollout) against
+    MJX's exact forward-mode columns, for every identified parameter: the two engines have the same
+    derivatives, so a fit's Jacobian does not depend on which one computes it.
+
+    The step of each column is chosen as a finite-difference code would, without looking at the exact
+    column: of the steps 10^-3.5 ... 10^-6.5 of each value, the one whose difference agrees best with
+    the next smaller step's (too large: truncation of the stick-slip's curvature; too small: the
+    rollouts' rounding, which the stick-slip amplifies to ~1e-9 of the outputs).
+    """
+    from coexos_id.physics import backend
+    names, theta0, _, jvp, (point, cond, q, qd) = problem
+    scale = np.array([max(abs(float(t)), s.scale) for t, s in zip(theta0, params.specs_of(names, default_params))])
+    theta0, n = np.asarray(theta0, float), len(names)
+    rel_steps = 10.0 ** -np.arange(3.5, 6.51, 0.5)
+    sets = [params.with_values(point, names, theta0 + sign * h * scale[i] * np.eye(n)[i], np)
+            for h in rel_steps for sign in (1.0, -1.0) for i in range(n)]
+    trajs = backend.rollout_lanes(sim, sets, [cond] * len(sets), [q] * len(sets), [qd] * len(sets), sim_config)
+    out = np.stack([np.concatenate([t.qpos[:, list(sim.idx.passive_qpos)].ravel() * 1e3, t.torque_sensor_nm.ravel()])
+                    for t in trajs]).reshape(len(rel_steps), 2, n, -1)
+    fd = (out[:, 0] - out[:, 1]) / (2 * rel_steps[:, None, None] * scale[None, :, None])     # (steps, n, outputs)
+    worst = []
+    for i, name in enumerate(names):
+        agree = [np.linalg.norm(fd[k, i] - fd[k + 1, i]) / np.linalg.norm(fd[k + 1, i]) for k in range(len(rel_steps) - 1)]
+        best = fd[int(np.argmin(agree)), i]
+        ad = np.asarray(jvp(jnp.asarray(theta0), jnp.zeros(n).at[i].set(1.0)))
+        worst.append((float(np.linalg.norm(ad - best) / np.linalg.norm(ad)), name))
+    bad = [(r, name) for r, name in worst if not r < 1e-5]
+    assert not bad, f"native FD vs MJX forward mode relative error >= 1e-5 for {sorted(bad, reverse=True)[:10]}"

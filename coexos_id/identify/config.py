@@ -15,6 +15,7 @@ from pathlib import Path
 
 from coexos_id import fileio
 from coexos_id.model import params
+from coexos_id.physics.backend import BACKENDS
 
 DEVICE_PREFIXES = ("sliders.", "drives.")
 PARTICIPANT_PREFIXES = ("tissue.", "shoulder.")
@@ -38,7 +39,7 @@ COARSEST_RESOLVED_STEP_S = 1e-3
 # ``optax.NAME(learning_rate)`` and steps on the gradient ``J^T r`` of the recipe's Jacobian.
 OPTAX_OPTIMIZERS = ("adam", "adamw", "nadam", "adabelief", "rmsprop", "sgd")
 OPTIMIZERS = ("levenberg-marquardt",) + OPTAX_OPTIMIZERS
-# How the Jacobian is computed (``identify/residuals.py``, ``resolve_jacobian_mode``).
+# How the Jacobian is computed (``identify/jacobians.py``, ``resolve_jacobian_mode``).
 JACOBIAN_MODES = ("auto", "vmap", "loop", "fd")
 INTERVALS = ("hac", "gauss-newton")
 
@@ -78,6 +79,9 @@ class FitConfig:
     displacement_noise_m: float = _field(5e-4, gt=0.0)   # sigma of d1-d3 (draw-wire noise and resolution)
     torque_noise_nm: float = _field(0.3, gt=0.0)         # sigma of T1-T5
     prior_relative_std: float = _field(0.0, min=0.0)     # > 0: weak prior around the start values (MAP)
+    backend: str = _field("auto", choices=BACKENDS)
+    # the simulation engine: "native" (the C plugin under C MuJoCo, every rollout a lane of mujoco.rollout on
+    # all cores: central-difference Jacobians), "mjx" (JAX: GPUs, exact JVPs), "auto" (native on a CPU)
     jacobian: str = _field("auto", choices=JACOBIAN_MODES)
     # "vmap" (exact, all JVP columns at once), "loop" (exact, one compiled JVP per column), "fd" (central
     # differences of step fd_step, all columns and trials in one batched call: no JVP), "auto" (fd on a

@@ -40,16 +40,25 @@ def lm_step(J: np.ndarray, r: np.ndarray, lam: float) -> np.ndarray:
         return -np.linalg.lstsq(A, g, rcond=None)[0]
 
 
+def predicted_fall(J: np.ndarray, r: np.ndarray) -> float:
+    """The fall of ``0.5 |r|^2`` that the undamped Gauss-Newton step predicts, ``0.5 g^T (J^T J)^+ g``
+    with ``g = J^T r``: zero exactly where the gradient is (the linear model's optimum)."""
+    du = -np.linalg.lstsq(J, r, rcond=None)[0]
+    return 0.5 * float(r @ r) - 0.5 * float(np.sum((r + J @ du) ** 2))
+
+
 @dataclasses.dataclass(frozen=True)
 class LMOptions:
     """Settings of :func:`levenberg_marquardt`.
 
-    Each iteration tries ``lm_step(J, r, lam)``, raising lambda x4 until the cost falls (``tries``
-    times at most), and lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0
+    Each iteration tries ``lm_step(J, r, lam)``, raising lambda x4, then x8, x16, ... until the cost
+    falls (``tries`` times at most, and only while the linear model of the step predicts a fall of at
+    least ``tolerance`` of the cost), and lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0
     scales a step down so that its largest entry among the first ``clipped`` (None: all) is at most
-    that (a trust region in unconstrained units).  Stops when no step lowers the cost, the relative
-    fall of an accepted step is below ``tolerance``, its largest entry is below ``step_tolerance``,
-    or after ``iterations``.
+    that (a trust region in unconstrained units).  Stops when the undamped Gauss-Newton step
+    predicts a fall below ``tolerance`` of the cost (:func:`predicted_fall`), no step lowers the cost,
+    the relative fall of an accepted step is below ``tolerance``, its largest entry is below
+    ``step_tolerance``, or after ``iterations``.
     """
     iterations: int
     lambda0: float = 1e-2
@@ -92,8 +101,8 @@ class OptimizerState:
     """Where an optimiser is (in ``on_step``) or stopped: the point, its residual ``r`` (and Jacobian
     ``J`` and the caller's ``aux``, unless the caller did not want the last ones), the damping, the
     costs ``0.5 |r|^2`` from the start, iterations run, central-difference Jacobians taken by the
-    guard, and why it stopped (``"iterations"``, ``"no improvement"``, ``"tolerance"``, ``"step"``,
-    ``"diverged"``, ``"patience"``)."""
+    guard, and why it stopped (``"iterations"``, ``"predicted"``, ``"no improvement"``, ``"tolerance"``,
+    ``"step"``, ``"diverged"``, ``"patience"``)."""
     u: np.ndarray
     r: np.ndarray
     J: np.ndarray
@@ -141,6 +150,13 @@ def levenberg_marquardt(evaluate, u: np.ndarray, r: np.ndarray, J: np.ndarray, a
                      else "the exact Jacobian explodes (stick-slip)", guard.fd_step)
             st.J = guard.fd_jacobian(st.u)
             st.n_fd += 1
+        if predicted_fall(st.J, st.r) < options.tolerance * cost:
+            # The Gauss-Newton step itself would gain less than the tolerance: the gradient is zero to
+            # the tolerance, and the damped tries could only confirm it (each costs a rollout).
+            log.info("%sthe Gauss-Newton step would lower the cost by less than %.2g of it: converged",
+                     say, options.tolerance)
+            st.converged, st.stop = True, "predicted"
+            break
         step = _damped_step(evaluate, st, cost, options, guard, f"{say}iteration {it + 1}")
         if step is None:
             log.info("%sno step lowers the cost any more (lambda %.3g): converged", say, st.lam)
@@ -174,13 +190,17 @@ def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, 
     (``st.J``, ``st.n_fd``, ``st.lam`` are updated in place).
     """
     for attempt in range(2):
+        up = LAMBDA_UP
         for _ in range(options.tries):
             du = options.clip(lm_step(st.J, st.r, st.lam))
+            if cost - 0.5 * float(np.sum((st.r + st.J @ du) ** 2)) < options.tolerance * cost:
+                break       # even the linear model gains less than the tolerance: larger lambdas gain less
             r_new = evaluate(st.u + du, False)[0]
             cost_new = cost_of(r_new)
             if cost_new < cost:
                 return du, r_new, cost_new
-            st.lam *= LAMBDA_UP
+            st.lam *= up
+            up *= 2.0       # each further refusal doubles the factor (Nielsen): the range is covered in few tries
         if guard is None or attempt == 1:
             return None
         log.info("%s: no step of the exact Jacobian helps; retrying with central differences", where)

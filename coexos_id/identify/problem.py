@@ -15,7 +15,7 @@ import jax
 import numpy as np
 from scipy.signal import savgol_filter
 
-from coexos_id.identify import residuals
+from coexos_id.identify import jacobians, residuals
 from coexos_id.identify.config import (
     COARSEST_RESOLVED_STEP_S,
     DEVICE_PREFIXES,
@@ -27,6 +27,7 @@ from coexos_id.identify.config import (
     select_names,
 )
 from coexos_id.model import params
+from coexos_id.physics import backend as physics_backend
 from coexos_id.physics.forces import Condition, SimConfig, default_sim_config
 from coexos_id.physics.sim import Simulator
 
@@ -166,10 +167,11 @@ class FitProblem:
     prior: residuals.GaussianPrior | None
     residuals_fn: object
     jacobians_fn: object
-    jacobian_mode: str            # as resolved (residuals.resolve_jacobian_mode)
+    jacobian_mode: str            # as resolved (jacobians.resolve_jacobian_mode)
     fd_step: float
     sim: Simulator
     sim_config: SimConfig
+    engine: str = "mjx"            # "native" or "mjx" (physics.backend.resolve of the recipe's backend)
 
     def evaluate(self, u, jacobian: str | None = None):
         """``(r, J, r_by_trial)``; ``jacobian``: None, ``"recipe"`` (the recipe's mode) or ``"fd"``."""
@@ -180,7 +182,7 @@ class FitProblem:
         if jacobian == "recipe":
             J_t = np.asarray(self.jacobians_fn(U, self.batch))
         elif jacobian == "fd":
-            J_t = residuals.central_differences(self.residuals_fn, U, self.batch, self.fd_step)
+            J_t = jacobians.central_differences(self.residuals_fn, U, self.batch, self.fd_step)
         r, J = residuals.assemble(self.layout, r_t, J_t)
         if self.prior is not None:
             x = np.asarray(residuals.to_physical(u, self.lo, self.hi))
@@ -246,11 +248,16 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params
     prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.drive_feedforward else None,
                         cfg.start_transient_s) for t in trials]
     batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
-    mode = residuals.resolve_jacobian_mode(cfg.jacobian)
-    if reuse is not None and reuse.layout == layout and reuse.jacobian_mode == mode:
+    # "auto" with an exact Jacobian mode asked for: the engine that can give it
+    engine = "mjx" if cfg.backend == "auto" and cfg.jacobian in ("vmap", "loop") else physics_backend.resolve(cfg.backend)
+    try:
+        mode = jacobians.resolve_jacobian_mode(cfg.jacobian, engine)
+    except ValueError as exc:
+        raise FitError(f"fit recipe: {exc}") from None
+    if reuse is not None and reuse.layout == layout and reuse.jacobian_mode == mode and reuse.engine == engine:
         residuals_fn, jacobians_fn = reuse.residuals_fn, reuse.jacobians_fn
     else:
-        residuals_fn, jacobians_fn = residuals.make_batch_functions(sim, layout, sim_cfg, mode, cfg.fd_step)
+        residuals_fn, jacobians_fn = jacobians.make_batch_functions(sim, layout, sim_cfg, mode, cfg.fd_step, engine)
     first = {t.participant: t for t in reversed(trials)}
     names = _global_names(layout)
     x0 = _start_values(trials, layout, base, prior, first)
@@ -258,7 +265,7 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params
     u0 = residuals.to_unconstrained(x0, lo, hi) if u_start is None else np.asarray(u_start, float)
     return FitProblem(layout, list(trials), batch, base, first, u0, lo, hi,
                       _gaussian_prior(names, x0, prior_std, cfg), residuals_fn, jacobians_fn, mode, cfg.fd_step,
-                      sim, sim_cfg)
+                      sim, sim_cfg, engine)
 
 
 def _layout(trials: list[RawTrial], cfg: FitConfig, participant_only: bool) -> residuals.FitLayout:

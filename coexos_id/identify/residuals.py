@@ -30,8 +30,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.special import expit
 
-from coexos_id.identify.config import JACOBIAN_MODES
 from coexos_id.model import params, units
 from coexos_id.physics.forces import Condition, SimConfig
 from coexos_id.physics.sim import Simulator
@@ -123,8 +123,9 @@ def unit_of(name: str) -> str:
     return "s" if name in OFFSET_NAMES else units.unit_of(name)
 
 
-def to_physical(u, lo, hi):
-    return lo + (hi - lo) * jax.nn.sigmoid(u)
+def to_physical(u, lo, hi, xp=jnp):
+    sigmoid = jax.nn.sigmoid if xp is jnp else expit
+    return lo + (hi - lo) * sigmoid(u)
 
 
 def to_unconstrained(x, lo, hi):
@@ -137,11 +138,11 @@ def dphys_du(u, lo, hi):
     return (hi - lo) * s * (1 - s)
 
 
-def _interp(t_query, t_grid, values):
+def _interp(t_query, t_grid, values, xp=jnp):
     """Linear interpolation of (T, k) values on a uniform grid at t_query (M,) -> (M, k)."""
     dt = t_grid[1] - t_grid[0]
-    x = jnp.clip((t_query - t_grid[0]) / dt, 0.0, t_grid.shape[0] - 1.000001)
-    i = jnp.floor(x).astype(jnp.int32)
+    x = xp.clip((t_query - t_grid[0]) / dt, 0.0, t_grid.shape[0] - 1.000001)
+    i = xp.floor(x).astype(xp.int32)
     w = (x - i)[:, None]
     return values[i] * (1 - w) + values[i + 1] * w
 
@@ -177,14 +178,16 @@ def drive_feedforward_basis(q, qd, qdd, torque_nm, armature_kg_m2, cfg: SimConfi
     return e, ed
 
 
-def drive_reference(trial: TrialData, p: params.Params):
-    """Reference of the simulated drives: measured angles plus the feed-forward tracking error. Traceable."""
+def drive_reference(trial: TrialData, p: params.Params, xp=jnp):
+    """Reference of the simulated drives: measured angles plus the feed-forward tracking error.
+
+    Traceable with ``xp=jax.numpy``; ``xp=numpy`` for the native engine."""
     if trial.ff_e is None:
         return trial.q_ref, trial.qd_ref
     dr = p.device.drives
-    coef = jnp.stack([jnp.ones_like(dr.coulomb_nm), dr.viscous_nm_s_per_rad, dr.coulomb_nm, dr.stribeck_nm])
-    return (trial.q_ref + jnp.einsum("kj,ktj->tj", coef, trial.ff_e),
-            trial.qd_ref + jnp.einsum("kj,ktj->tj", coef, trial.ff_ed))
+    coef = xp.stack([xp.ones_like(dr.coulomb_nm), dr.viscous_nm_s_per_rad, dr.coulomb_nm, dr.stribeck_nm])
+    return (trial.q_ref + xp.einsum("kj,ktj->tj", coef, trial.ff_e),
+            trial.qd_ref + xp.einsum("kj,ktj->tj", coef, trial.ff_ed))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,23 +200,23 @@ class TrialPrelude:
     hi: np.ndarray
     slider_q: np.ndarray         # qpos of the sliders d1-d3
 
-    def physical(self, u, trial: TrialData):
+    def physical(self, u, trial: TrialData, xp=jnp):
         """Unconstrained unknowns of a trial -> (physical values, the trial's Params)."""
-        x = to_physical(u, self.lo, self.hi)
-        return x, params.with_values(trial.base, self.model_names, x[self.model_pos])
+        x = to_physical(u, self.lo, self.hi, xp)
+        return x, params.with_values(trial.base, self.model_names, x[self.model_pos], xp)
 
     def offsets(self, x):
         """(draw-wire delay, torque delay) [s] of a trial's physical values (0 where not fitted)."""
         return tuple(x[self.off_pos[n]] if n in self.off_pos else 0.0 for n in OFFSET_NAMES)
 
-    def measurement_residual(self, x, trial: TrialData, time_s, qpos, torque_nm):
+    def measurement_residual(self, x, trial: TrialData, time_s, qpos, torque_nm, xp=jnp):
         """Simulated minus measured d1-d3 and T1-T5 at the measured (delayed) times, weighted: (M*8,)."""
         tau_d, tau_t = self.offsets(x)
-        d_sim = _interp(trial.t_meas - tau_d, time_s, qpos[:, self.slider_q])
-        t_sim = _interp(trial.t_meas - tau_t, time_s, torque_nm)
+        d_sim = _interp(trial.t_meas - tau_d, time_s, qpos[:, self.slider_q], xp)
+        t_sim = _interp(trial.t_meas - tau_t, time_s, torque_nm, xp)
         r_d = (d_sim - trial.d_meas) * trial.d_weight
         r_t = (t_sim - trial.t2_meas) * trial.t_weight
-        return jnp.concatenate([r_d.ravel(), r_t.ravel()])
+        return xp.concatenate([r_d.ravel(), r_t.ravel()])
 
 
 def trial_prelude(sim: Simulator, layout: FitLayout) -> TrialPrelude:
@@ -239,114 +242,6 @@ def make_trial_residual(sim: Simulator, layout: FitLayout, cfg: SimConfig):
         return pre.measurement_residual(x, trial, traj.time_s, traj.qpos, traj.torque_sensor_nm)
 
     return residual
-
-
-def resolve_jacobian_mode(mode: str) -> str:
-    """``"auto"`` -> ``"fd"`` on a CPU, ``"vmap"`` on an accelerator; any other mode is checked and kept.
-
-    On a CPU central differences are both cheaper (a rollout costs about a quarter of a JVP, and
-    nothing but the residual compiles) and better for the step: on the recovery problem of
-    ``tests/test_fit.py`` they reached the truth's cost in 9 iterations, where exact JVPs stalled
-    above it after 14 (fit/README.md, "Jacobians").
-    """
-    if mode == "auto":
-        return "fd" if jax.default_backend() == "cpu" else "vmap"
-    if mode not in JACOBIAN_MODES:
-        raise ValueError(f"jacobian mode must be one of {JACOBIAN_MODES}, got {mode!r}")
-    return mode
-
-
-def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode: str = "auto",
-                         fd_step: float = 1e-2):
-    """Jitted ``residuals(U, trials) -> (n_trials, R)`` and ``jacobians(U, trials) -> (n_trials, R, k)``.
-
-    ``U`` is (n_trials, k): each trial's slice of ``u`` (see ``FitLayout.trial_columns``).
-    ``mode``: ``"fd"`` (the CPU default, ``"auto"``: :func:`resolve_jacobian_mode`): central
-    differences of step ``fd_step`` (unconstrained units), all 2k perturbed parameter sets of all
-    trials as the lanes of one batched program (:func:`lane_program`), at a truncation error of
-    order ``fd_step**2`` (smooth costs only: fit/README.md, "Time step").  ``"vmap"`` batches
-    the k exact JVPs (``jax.jacfwd``; for accelerators), ``"loop"`` calls one compiled JVP per
-    trial and column (on a CPU XLA compiles the vmapped JVP of a long rollout very slowly, while
-    a single JVP compiles in about a minute).
-    """
-    res = make_trial_residual(sim, layout, cfg)
-    mode = resolve_jacobian_mode(mode)
-    if mode == "fd":
-        lanes = lane_program(res)
-        return (lambda U, trials: lanes(np.asarray(U)[None], trials)[0],
-                lambda U, trials: central_differences_batched(lanes, U, trials, fd_step))
-    if mode == "vmap":
-        return jax.jit(jax.vmap(res)), jax.jit(jax.vmap(jax.jacfwd(res)))
-    # On a CPU, vmapping a long rollout's JVP is slower than a loop and compiles for minutes:
-    # one compiled residual and one compiled JVP, called per trial (and per column).
-    one = jax.jit(res)
-    column = jax.jit(lambda u, v, trial: jax.jvp(lambda w: res(w, trial), (u,), (v,))[1])
-    pick = lambda trials, i: jax.tree.map(lambda x: x[i], trials)
-
-    def residuals(U, trials):
-        return np.stack([np.asarray(one(U[i], pick(trials, i))) for i in range(U.shape[0])])
-
-    def jacobians(U, trials):
-        eye = np.eye(U.shape[1])
-        return np.stack([np.stack([np.asarray(column(U[i], eye[j], pick(trials, i))) for j in range(U.shape[1])],
-                                  axis=-1) for i in range(U.shape[0])])
-
-    return residuals, jacobians
-
-
-def lane_program(res):
-    """``lanes(U (L, n_trials, k), trials) -> (L, n_trials, R)``: ``res`` on L parameter sets of every trial.
-
-    Two nested vmaps -- trials inside, parameter sets ("lanes") outside -- in one jitted program.
-    On this CPU the shape matters (measured, mechanism not traced; fit/README.md, "Batched central
-    differences"):
-    8 lanes x 2 trials of Experiments I and III ran 14x faster per rollout than one trial alone
-    (MJX on a CPU is dispatch-bound at batch 1), but with a batch axis of size 1, or one flat vmap,
-    the same program ran 30-60x *slower* than the loop.  So both axes are padded to at least 2
-    (the copies' results are dropped).  One compile per shape.
-    """
-    f = jax.jit(jax.vmap(jax.vmap(res), in_axes=(0, None)))
-    return lambda U, trials: call_padded(f, (U,), trials)
-
-
-def call_padded(f, lane_args, trials):
-    """``f(*lane_args, trials)`` with the lane and trial axes padded to at least 2 (see :func:`lane_program`).
-
-    ``lane_args``: arrays (L, n_trials, ...); ``trials``: a pytree of (n_trials, ...) arrays.  Every
-    output is cut back to ``[:L, :n_trials]``.
-    """
-    lane_args = [np.asarray(a) for a in lane_args]
-    n_l, n_t = lane_args[0].shape[:2]
-    if n_t < 2:
-        lane_args = [np.concatenate([a, a[:, -1:]], axis=1) for a in lane_args]
-        trials = jax.tree.map(lambda a: np.concatenate([a, a[-1:]]), trials)
-    if n_l < 2:
-        lane_args = [np.concatenate([a, a[-1:]]) for a in lane_args]
-    return jax.tree.map(lambda y: np.asarray(y)[:n_l, :n_t], f(*lane_args, trials))
-
-
-def central_differences_batched(lanes, U, trials, step: float) -> np.ndarray:
-    """:func:`central_differences` with all 2k evaluations as lanes of one call of :func:`lane_program`."""
-    U = np.asarray(U, float)
-    k = U.shape[1]
-    E = np.concatenate([np.eye(k), -np.eye(k)]) * step
-    R = np.asarray(lanes(U[None] + E[:, None, :], trials))
-    return np.stack([(R[j] - R[k + j]) / (2 * step) for j in range(k)], axis=-1)
-
-
-def central_differences(residuals, U, trials, step: float) -> np.ndarray:
-    """``(n_trials, R, k)`` central differences of ``residuals(U, trials)`` at ``step`` (unconstrained units).
-
-    Each trial depends only on its own row of ``U``, so moving column ``j`` of every row at once
-    gives every trial's column ``j``: 2k batch evaluations, whatever the number of trials.
-    """
-    U = np.asarray(U, float)
-    cols = []
-    for j in range(U.shape[1]):
-        E = np.zeros_like(U)
-        E[:, j] = step
-        cols.append((np.asarray(residuals(U + E, trials)) - np.asarray(residuals(U - E, trials))) / (2 * step))
-    return np.stack(cols, axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)

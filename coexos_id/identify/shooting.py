@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coexos_id.identify import optimize, residuals
+from coexos_id.identify import jacobians, optimize, residuals
 from coexos_id.identify.problem import FitProblem
 from coexos_id.identify.residuals import FitLayout, TrialData, dphys_du, to_physical
 from coexos_id.physics.forces import SimConfig, initial_tissue_state
@@ -159,7 +159,7 @@ def lift(pb: FitProblem, u0: np.ndarray, n_seg: int, fd_step: float) -> Lifted:
     def call(U, V):
         """U (L, n_t, k), V (L, n_t, S-1, nz) -> residual rows (L, n_t, R), defects (L, n_t, S-1, nz)."""
         Z = Z0[None] + scale * V
-        R, Zend = residuals.call_padded(lanes, (U, Z), batch)     # size-1 axes take a slow path on a CPU
+        R, Zend = jacobians.call_padded(lanes, (U, Z), batch)     # size-1 axes take a slow path on a CPU
         return R, (Zend - Z) / (DEFECT_FRACTION * scale)
 
     def evaluate(w, jacobian: bool):

@@ -188,27 +188,37 @@ def consider_shifts(pb, u: np.ndarray, cfg: FitConfig, converged: bool = True, r
     log.info("consider analysis: %s moved by +-1 sd, a refit of at most %d iterations each%s",
              ", ".join(n for n, _ in cfg.consider), cfg.consider_iterations,
              "" if converged else " (and one of the unshifted problem: the fit had not converged)")
-    ref = u if converged else _refit(pb, u, r0, J0, cfg)
-    plus, minus, labels, sds = [], [], [], []
+    refits = [] if converged else [(pb, r0)]
+    labels, sds = [], []
     for name, sd in cfg.consider:
         groups = ([(name, [True] * len(owners))] if name.startswith(DEVICE_PREFIXES) else
                   [(f"{pid}/{name}", [o == pid for o in owners]) for pid in pb.layout.participants])
         for label, mask in groups:
-            moved = []
-            for sign in (1.0, -1.0):
-                shifted = pb.with_fixed_shift(name, sign * sd, mask)
-                r = shifted.evaluate(u)[0]
-                if 0.5 * float(r @ r) == cost0:
-                    break                                 # the parameter does not reach these trials
-                moved.append(_refit(shifted, u, r, J0, cfg) - ref)
-            if len(moved) == 2:
-                plus.append(moved[0])
-                minus.append(moved[1])
-                labels.append(label)
-                sds.append(sd)
+            shifted = [pb.with_fixed_shift(name, sign * sd, mask) for sign in (1.0, -1.0)]
+            r = shifted[0].evaluate(u)[0]
+            if 0.5 * float(r @ r) == cost0:
+                continue                                  # the parameter does not reach these trials
+            refits += [(shifted[0], r), (shifted[1], shifted[1].evaluate(u)[0])]
+            labels.append(label)
+            sds.append(sd)
+    ends = _run_refits(refits, u, J0, cfg, parallel=pb.engine == "native")
+    ref = u if converged else ends.pop(0)
     if not labels:
         return np.zeros((u.size, 0)), [], []
-    return np.stack(plus + minus, axis=1), labels, sds
+    moved = [end - ref for end in ends]
+    return np.stack(moved[0::2] + moved[1::2], axis=1), labels, sds
+
+
+def _run_refits(refits, u: np.ndarray, J: np.ndarray, cfg: FitConfig, parallel: bool) -> list[np.ndarray]:
+    """:func:`_refit` of each ``(problem, residual at u)``, in order; on threads where ``parallel`` (the
+    native engine's rollouts release the GIL, and one refit's single rollouts use one core)."""
+    if not parallel or len(refits) < 2:
+        return [_refit(p, u, r, J, cfg) for p, r in refits]
+    from concurrent.futures import ThreadPoolExecutor
+
+    from coexos_id.physics.backend import default_threads
+    with ThreadPoolExecutor(max_workers=default_threads(len(refits))) as ex:
+        return list(ex.map(lambda job: _refit(job[0], u, job[1], J, cfg), refits))
 
 
 def _refit(pb, u: np.ndarray, r: np.ndarray, J: np.ndarray, cfg: FitConfig) -> np.ndarray:

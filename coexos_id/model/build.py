@@ -18,6 +18,7 @@ import dataclasses
 import functools
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -175,16 +176,19 @@ def indices(m: mujoco.MjModel) -> Indices:
 # ---------------------------------------------------------------------------
 # Parameters -> model fields: the one list.
 
-def field_updates(p: Params, sex: str = "male") -> list[tuple[str, str, jnp.ndarray]]:
+def field_updates(p: Params, sex: str = "male", xp=jnp) -> list[tuple[str, str, jnp.ndarray]]:
     """``[(model field, element name, value)]`` that a parameter set implies.
 
     Fields: ``body_pos``, ``body_ipos``, ``body_mass``, ``body_inertia``,
     ``site_pos`` (element = body/site name), ``dof_armature``, ``dof_damping``
-    (element = joint name).  Values are jnp arrays (traceable).
+    (element = joint name).  Values are arrays of ``xp``: ``jax.numpy`` (traceable, for
+    :func:`apply`) or ``numpy`` (about 50x cheaper, for :func:`write_numpy`).
     """
+    if xp is np:
+        p = jax.tree.map(np.asarray, p)
     arm, geo = p.participant.arm, p.participant.geometry
     drives, sliders = p.device.drives, p.device.sliders
-    z = lambda v: jnp.stack([jnp.zeros_like(v), jnp.zeros_like(v), v])
+    z = lambda v: xp.stack([xp.zeros_like(v), xp.zeros_like(v), v])
     _, table = DE_LEVA_1996[sex]
     up = [("body_pos", names.P1_CARRIAGE, z(geo.d0_m)),
           ("body_pos", names.P3_CARRIAGE, z(-(geo.d0_m + geo.upper_arm_strap_m))),
@@ -200,7 +204,7 @@ def field_updates(p: Params, sex: str = "male") -> list[tuple[str, str, jnp.ndar
         _, _, com, r_sag, r_trans, r_long = table[seg]
         up += [("body_ipos", body, z(-com * length)),
                ("body_mass", body, mass),
-               ("body_inertia", body, mass * (length * jnp.array([r_sag, r_trans, r_long])) ** 2)]
+               ("body_inertia", body, mass * (length * xp.array([r_sag, r_trans, r_long])) ** 2)]
     for i, j in enumerate(names.ACTIVE_JOINTS):
         up += [("dof_armature", j, drives.armature_kg_m2[i]),
                ("dof_damping", j, drives.viscous_nm_s_per_rad[i])]
@@ -241,8 +245,8 @@ def apply_numpy(mj: mujoco.MjModel, p: Params, sex: str = "male") -> mujoco.MjMo
 
 def write_numpy(m: mujoco.MjModel, p: Params, sex: str = "male") -> mujoco.MjModel:
     """The same updates written into the C ``MjModel`` ``m`` in place (no recompilation); returns ``m``."""
-    for field, name, value in field_updates(p, sex):
-        getattr(m, field)[_element_index(m, field, name)] = np.asarray(value)
+    for field, name, value in field_updates(p, sex, np):
+        getattr(m, field)[_element_index(m, field, name)] = value
     return m
 
 

@@ -278,19 +278,21 @@ def from_flat(values: dict[str, float], base: Params | None = None, source: str 
     return _rebuild(base, arrays)
 
 
-def with_values(base: Params, names_: list[str] | tuple[str, ...], values) -> Params:
-    """``base`` with the scalars ``names_`` set to ``values`` (traceable: jit, grad, vmap)."""
+def with_values(base: Params, names_: list[str] | tuple[str, ...], values, xp=jnp) -> Params:
+    """``base`` with the scalars ``names_`` set to ``values``: traceable (jit, grad, vmap) with
+    ``xp=jax.numpy``; NumPy leaves and no JAX call with ``xp=numpy`` (the native engine's lanes)."""
     where = _index_map(base)
     unknown = [n for n in names_ if n not in where]
     if unknown:
         raise ParameterError(f"unknown parameter(s) {unknown}")
-    groups = dict(_groups(base))
-    arrays = {}
+    groups, arrays = dict(_groups(base)), {}
     for k, n in enumerate(names_):
         gpath, field, idx = where[n]
-        arr = arrays.get((gpath, field), jnp.asarray(getattr(groups[gpath], field)))
-        arrays[(gpath, field)] = arr.at[idx].set(values[k]) if idx else values[k] + 0 * arr
-    return _rebuild(base, arrays)
+        arr = arrays.get((gpath, field), xp.array(getattr(groups[gpath], field), dtype=None if xp is jnp else float))
+        if xp is np:
+            arr[idx] = values[k]
+        arrays[(gpath, field)] = arr if xp is np else (arr.at[idx].set(values[k]) if idx else values[k] + 0 * arr)
+    return _rebuild(base, arrays, xp)
 
 
 def bounds(name: str) -> tuple[float, float]:
@@ -313,9 +315,9 @@ def spec_table(p: Params | None = None) -> dict[str, Spec]:
     return {n: spec for n, _, spec, _ in _flat_entries(default_params() if p is None else p)}
 
 
-def _rebuild(base: Params, arrays: dict[tuple[str, str], np.ndarray]) -> Params:
+def _rebuild(base: Params, arrays: dict[tuple[str, str], np.ndarray], xp=jnp) -> Params:
     groups = dict(_groups(base))
-    new_groups = {g: dataclasses.replace(obj, **{f: jnp.asarray(a) for (gp, f), a in arrays.items() if gp == g})
+    new_groups = {g: dataclasses.replace(obj, **{f: xp.asarray(a) for (gp, f), a in arrays.items() if gp == g})
                   for g, obj in groups.items()}
     return Params(
         device=DeviceParams(new_groups["device.sliders"], new_groups["device.drives"]),

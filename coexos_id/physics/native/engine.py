@@ -27,6 +27,7 @@ takes one per lane).
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 
 import mujoco
@@ -53,6 +54,7 @@ def load() -> ctypes.CDLL:
     return library.register()
 
 
+@functools.lru_cache(maxsize=None)
 def _fields(kind: str) -> dict[str, slice]:
     lib = load()
     count, name, size = (getattr(lib, f"coexos_{kind}_{x}") for x in ("count", "name", "size"))
@@ -66,12 +68,12 @@ def _fields(kind: str) -> dict[str, slice]:
 
 def param_layout() -> dict[str, slice]:
     """Where each parameter lives in the ``coexos_params`` numeric field (the C source's order)."""
-    return _fields("param")
+    return dict(_fields("param"))
 
 
 def model_layout() -> dict[str, slice]:
     """Where each model id lives in the ``coexos_layout`` numeric field."""
-    return _fields("layout")
+    return dict(_fields("layout"))
 
 
 def sensor_slices(m: mujoco.MjModel) -> tuple[slice, slice]:

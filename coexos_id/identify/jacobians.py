@@ -1,0 +1,167 @@
+"""Jacobians of the fit's residuals: central differences on the native engine or MJX, exact JVPs on MJX.
+
+:func:`make_batch_functions` is the one place that turns a fit's layout into its residual and
+Jacobian functions; which engine and which mode follow the recipe (``backend``, ``jacobian``) and
+the machine (:func:`resolve_jacobian_mode`, :func:`coexos_id.physics.backend.resolve`).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from coexos_id.identify import residuals
+from coexos_id.identify.config import JACOBIAN_MODES
+from coexos_id.identify.residuals import FitLayout, make_trial_residual
+from coexos_id.physics import backend
+from coexos_id.physics.forces import SimConfig
+from coexos_id.physics.sim import Simulator
+
+
+def resolve_jacobian_mode(mode: str, engine: str = "mjx") -> str:
+    """``"auto"`` -> ``"fd"`` on a CPU or with the native engine, ``"vmap"`` on an accelerator; any
+    other mode is checked and kept (the exact modes need ``engine = "mjx"``).
+
+    On a CPU central differences are both cheaper (a rollout costs about a quarter of a JVP, and
+    nothing but the residual compiles) and better for the step: on the recovery problem of
+    ``tests/test_fit.py`` they reached the truth's cost in 9 iterations, where exact JVPs stalled
+    above it after 14 (fit/README.md, "Jacobians").
+    """
+    if mode == "auto":
+        return "fd" if engine == "native" or jax.default_backend() == "cpu" else "vmap"
+    if mode not in JACOBIAN_MODES:
+        raise ValueError(f"jacobian mode must be one of {JACOBIAN_MODES}, got {mode!r}")
+    if engine == "native" and mode != "fd":
+        raise ValueError(f"jacobian = {mode!r} is exact forward-mode AD, which needs backend = 'mjx' "
+                         "(the native engine gives central differences: jacobian = 'fd' or 'auto')")
+    return mode
+
+
+def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode: str = "auto",
+                         fd_step: float = 1e-2, engine: str = "mjx"):
+    """``residuals(U, trials) -> (n_trials, R)`` and ``jacobians(U, trials) -> (n_trials, R, k)``.
+
+    ``U`` is (n_trials, k): each trial's slice of ``u`` (see ``FitLayout.trial_columns``).
+    ``engine``: ``"native"`` (the C plugin: every lane one ``mujoco.rollout`` lane on all cores,
+    :func:`native_lane_program`; central differences only) or ``"mjx"`` (jitted JAX programs).
+    ``mode``: ``"fd"`` (the CPU default, ``"auto"``: :func:`resolve_jacobian_mode`): central
+    differences of step ``fd_step`` (unconstrained units), all 2k perturbed parameter sets of all
+    trials as the lanes of one batched program (:func:`lane_program`), at a truncation error of
+    order ``fd_step**2`` (smooth costs only: fit/README.md, "Time step").  ``"vmap"`` batches
+    the k exact JVPs (``jax.jacfwd``; for accelerators), ``"loop"`` calls one compiled JVP per
+    trial and column (on a CPU XLA compiles the vmapped JVP of a long rollout very slowly, while
+    a single JVP compiles in about a minute).
+    """
+    mode = resolve_jacobian_mode(mode, engine)
+    if engine == "native":
+        lanes = native_lane_program(sim, layout, cfg)
+        return (lambda U, trials: lanes(np.asarray(U)[None], trials)[0],
+                lambda U, trials: central_differences_batched(lanes, U, trials, fd_step))
+    res = make_trial_residual(sim, layout, cfg)
+    if mode == "fd":
+        lanes = lane_program(res)
+        return (lambda U, trials: lanes(np.asarray(U)[None], trials)[0],
+                lambda U, trials: central_differences_batched(lanes, U, trials, fd_step))
+    if mode == "vmap":
+        return jax.jit(jax.vmap(res)), jax.jit(jax.vmap(jax.jacfwd(res)))
+    # On a CPU, vmapping a long rollout's JVP is slower than a loop and compiles for minutes:
+    # one compiled residual and one compiled JVP, called per trial (and per column).
+    one = jax.jit(res)
+    column = jax.jit(lambda u, v, trial: jax.jvp(lambda w: res(w, trial), (u,), (v,))[1])
+    pick = lambda trials, i: jax.tree.map(lambda x: x[i], trials)
+
+    def residuals(U, trials):
+        return np.stack([np.asarray(one(U[i], pick(trials, i))) for i in range(U.shape[0])])
+
+    def jacobians(U, trials):
+        eye = np.eye(U.shape[1])
+        return np.stack([np.stack([np.asarray(column(U[i], eye[j], pick(trials, i))) for j in range(U.shape[1])],
+                                  axis=-1) for i in range(U.shape[0])])
+
+    return residuals, jacobians
+
+
+def native_lane_program(sim: Simulator, layout: FitLayout, cfg: SimConfig):
+    """``lanes(U (L, n_trials, k), trials) -> (L, n_trials, R)`` on the native engine (NumPy, no JAX).
+
+    The same residual as :func:`coexos_id.identify.residuals.make_trial_residual` -- unknowns to
+    parameters, the drives' feed-forward reference, the rollout, the delayed measurement residual --
+    with every (parameter set, trial) lane a lane of one ``mujoco.rollout`` call on all cores
+    (:func:`coexos_id.physics.backend.rollout_lanes`); the parameters are written into pooled models,
+    nothing compiles.
+    """
+    pre = residuals.trial_prelude(sim, layout)
+
+    def lanes(U, trials):
+        U = np.asarray(U, float)
+        n_l, n_t = U.shape[:2]
+        per_trial = [jax.tree.map(lambda a, i=i: np.asarray(a[i]), trials) for i in range(n_t)]
+        xs, ps, refs = [], [], []
+        for lane in range(n_l):
+            for i, trial in enumerate(per_trial):
+                x, p = pre.physical(U[lane, i], trial, np)
+                xs.append(x)
+                ps.append(p)
+                refs.append(residuals.drive_reference(trial, p, np))
+        trajs = backend.rollout_lanes(sim, ps, [t.cond for _ in range(n_l) for t in per_trial],
+                                      [q for q, _ in refs], [qd for _, qd in refs], cfg)
+        out = [pre.measurement_residual(x, per_trial[j % n_t], tr.time_s, tr.qpos, tr.torque_sensor_nm, np)
+               for j, (x, tr) in enumerate(zip(xs, trajs))]
+        return np.stack(out).reshape(n_l, n_t, -1)
+
+    return lanes
+
+
+def lane_program(res):
+    """``lanes(U (L, n_trials, k), trials) -> (L, n_trials, R)``: ``res`` on L parameter sets of every trial.
+
+    Two nested vmaps -- trials inside, parameter sets ("lanes") outside -- in one jitted program.
+    On this CPU the shape matters (measured, mechanism not traced; fit/README.md, "Batched central
+    differences"):
+    8 lanes x 2 trials of Experiments I and III ran 14x faster per rollout than one trial alone
+    (MJX on a CPU is dispatch-bound at batch 1), but with a batch axis of size 1, or one flat vmap,
+    the same program ran 30-60x *slower* than the loop.  So both axes are padded to at least 2
+    (the copies' results are dropped).  One compile per shape.
+    """
+    f = jax.jit(jax.vmap(jax.vmap(res), in_axes=(0, None)))
+    return lambda U, trials: call_padded(f, (U,), trials)
+
+
+def call_padded(f, lane_args, trials):
+    """``f(*lane_args, trials)`` with the lane and trial axes padded to at least 2 (see :func:`lane_program`).
+
+    ``lane_args``: arrays (L, n_trials, ...); ``trials``: a pytree of (n_trials, ...) arrays.  Every
+    output is cut back to ``[:L, :n_trials]``.
+    """
+    lane_args = [np.asarray(a) for a in lane_args]
+    n_l, n_t = lane_args[0].shape[:2]
+    if n_t < 2:
+        lane_args = [np.concatenate([a, a[:, -1:]], axis=1) for a in lane_args]
+        trials = jax.tree.map(lambda a: np.concatenate([a, a[-1:]]), trials)
+    if n_l < 2:
+        lane_args = [np.concatenate([a, a[-1:]]) for a in lane_args]
+    return jax.tree.map(lambda y: np.asarray(y)[:n_l, :n_t], f(*lane_args, trials))
+
+
+def central_differences_batched(lanes, U, trials, step: float) -> np.ndarray:
+    """:func:`central_differences` with all 2k evaluations as lanes of one call of :func:`lane_program`."""
+    U = np.asarray(U, float)
+    k = U.shape[1]
+    E = np.concatenate([np.eye(k), -np.eye(k)]) * step
+    R = np.asarray(lanes(U[None] + E[:, None, :], trials))
+    return np.stack([(R[j] - R[k + j]) / (2 * step) for j in range(k)], axis=-1)
+
+
+def central_differences(residuals, U, trials, step: float) -> np.ndarray:
+    """``(n_trials, R, k)`` central differences of ``residuals(U, trials)`` at ``step`` (unconstrained units).
+
+    Each trial depends only on its own row of ``U``, so moving column ``j`` of every row at once
+    gives every trial's column ``j``: 2k batch evaluations, whatever the number of trials.
+    """
+    U = np.asarray(U, float)
+    cols = []
+    for j in range(U.shape[1]):
+        E = np.zeros_like(U)
+        E[:, j] = step
+        cols.append((np.asarray(residuals(U + E, trials)) - np.asarray(residuals(U - E, trials))) / (2 * step))
+    return np.stack(cols, axis=-1)

@@ -1,0 +1,154 @@
+"""One simulator interface, two engines: ``native`` (the C plugin under C MuJoCo) and ``mjx``.
+
+* ``native`` (:mod:`coexos_id.physics.native`): the whole physics inside ``mj_step``, trials run by
+  ``mujoco.rollout`` on all cores, parameters written into pooled model copies (no recompile).
+  The default on a CPU: about 100x MJX's steps per second there, and nothing to compile.
+* ``mjx`` (:class:`coexos_id.physics.sim.Simulator`): differentiable and batched by JAX; the
+  engine for GPUs and for exact forward-mode Jacobians.
+
+Both return :class:`~coexos_id.physics.sim.Trajectory` rows sampled the same way (one per log
+interval, at its start); ``tests/test_native.py`` holds them to 1e-9 of each other.
+
+    >>> traj = backend.rollout(sim, p, cond, q_ref, qd_ref, cfg)                  # auto: native on a CPU
+    >>> trajs = backend.rollout_lanes(sim, [p1, p2], [cond] * 2, [q, q], [qd, qd], cfg)
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import threading
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+
+from coexos_id.model.params import Params
+from coexos_id.physics.forces import Condition, SimConfig
+from coexos_id.physics.sim import Simulator, Trajectory
+
+BACKENDS = ("auto", "native", "mjx")
+
+
+def resolve(backend: str = "auto") -> str:
+    """``"auto"`` -> ``"native"`` when JAX computes on the CPU, else ``"mjx"``; the others are checked."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend != "auto":
+        return backend
+    import jax
+    return "native" if jax.default_backend() == "cpu" else "mjx"
+
+
+# ---------------------------------------------------------------------------
+# Native: a pool of model copies per (side, time step)
+
+class ModelPool:
+    """Compiled native models of one side and time step: ``take(n)`` gives ``n`` distinct copies.
+
+    Each lane of a batch needs its own model (its parameters are model data); copying a compiled
+    model costs microseconds, compiling it a quarter of a second.  A caller owns the models it took
+    until its next ``take``: a pool belongs to one thread (:func:`pool_for`).
+    """
+
+    def __init__(self, side: str, timestep: float, template: mujoco.MjModel | None = None):
+        from coexos_id.physics.native import engine
+        self.template = engine.native_model(side, timestep) if template is None else copy.copy(template)
+        self.models: list[mujoco.MjModel] = []
+        self.data: list[mujoco.MjData] = []
+
+    def take(self, n: int) -> list[mujoco.MjModel]:
+        while len(self.models) < n:
+            self.models.append(copy.copy(self.template))
+        return self.models[:n]
+
+    def datas(self, n: int) -> list[mujoco.MjData]:
+        while len(self.data) < n:
+            self.data.append(mujoco.MjData(self.template))
+        return self.data[:n]
+
+
+_POOLS = threading.local()      # per thread: {(side, time step): ModelPool}
+_TEMPLATES: dict[tuple[str, float], mujoco.MjModel] = {}
+_TEMPLATES_LOCK = threading.Lock()
+
+
+def pool_for(sim: Simulator) -> ModelPool:
+    """This thread's :class:`ModelPool` for ``sim``'s side and time step (one compile per process)."""
+    key = (sim.side, float(sim.dt))
+    pools = _POOLS.__dict__.setdefault("pools", {})
+    if key not in pools:
+        with _TEMPLATES_LOCK:
+            if key not in _TEMPLATES:
+                _TEMPLATES[key] = ModelPool(*key).template
+            pools[key] = ModelPool(*key, template=_TEMPLATES[key])
+    return pools[key]
+
+
+def default_threads(lanes: int) -> int:
+    """Threads for ``lanes`` rollouts: every core this process may use, at most one per lane."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:          # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, lanes))
+
+
+def rollout_lanes(sim: Simulator, ps: Sequence[Params], conds: Sequence[Condition], q_refs, qd_refs,
+                  cfg: SimConfig, nthread: int | None = None) -> list[Trajectory]:
+    """Native rollouts of many lanes (parameter set, condition, references) in one ``mujoco.rollout``.
+
+    ``q_refs[i]``, ``qd_refs[i]``: (T_i, 5) at the simulation rate, cut to a multiple of
+    ``sim.substeps``; lanes of different lengths run as one call per length.  Returns one
+    NumPy :class:`Trajectory` per lane, in order.
+    """
+    from coexos_id.physics.native import engine
+    n = len(ps)
+    if not (len(conds) == len(q_refs) == len(qd_refs) == n):
+        raise ValueError(f"rollout_lanes: {n} parameter sets, {len(conds)} conditions, {len(q_refs)} and "
+                         f"{len(qd_refs)} references: one of each per lane")
+    refs = [_cut(q, qd, sim.substeps) for q, qd in zip(q_refs, qd_refs)]
+    pool = pool_for(sim)
+    out: list[Trajectory | None] = [None] * n
+    models = pool.take(n)
+    for m, p, c in zip(models, ps, conds):
+        engine.write_native_params(m, p, c, cfg, sim.sex)
+    for length in sorted({q.shape[0] for q, _ in refs}):
+        lanes = [i for i in range(n) if refs[i][0].shape[0] == length]
+        z0 = np.stack([engine.initial_state(models[i], sim.initial_qpos(refs[i][0][0], np)) for i in lanes])
+        ctrl = np.stack([engine.controls(*refs[i]) for i in lanes])
+        threads = nthread or default_threads(len(lanes))
+        states, sens = engine.rollout_batch([models[i] for i in lanes], z0, ctrl, nthread=threads,
+                                            data=pool.datas(threads))
+        for k, i in enumerate(lanes):
+            out[i] = engine.trajectory_from(models[i], z0[k], states[k], sens[k], refs[i][0], sim.substeps)
+    return out
+
+
+def _cut(q_ref, qd_ref, substeps: int):
+    q_ref, qd_ref = np.asarray(q_ref, float), np.asarray(qd_ref, float)
+    n = q_ref.shape[0] // substeps * substeps
+    if n == 0:
+        raise ValueError(f"a reference of {q_ref.shape[0]} steps is shorter than one log interval "
+                         f"({substeps} steps)")
+    return q_ref[:n], qd_ref[:n]
+
+
+def rollout(sim: Simulator, p: Params, cond: Condition, q_ref, qd_ref, cfg: SimConfig,
+            backend: str = "auto") -> Trajectory:
+    """One trial on ``backend`` (:func:`resolve`); the trajectory's arrays are NumPy."""
+    if resolve(backend) == "native":
+        return rollout_lanes(sim, [p], [cond], [q_ref], [qd_ref], cfg, nthread=1)[0]
+    import jax
+    return jax.tree.map(np.asarray, _jitted_rollout(sim)(p, cond, q_ref, qd_ref, cfg))
+
+
+_JITTED: dict[int, object] = {}
+
+
+def _jitted_rollout(sim: Simulator):
+    """One compiled MJX rollout per simulator object, for the life of the process."""
+    import jax
+    if id(sim) not in _JITTED:
+        _JITTED[id(sim)] = (sim, jax.jit(sim.rollout))
+    return _JITTED[id(sim)][1]
