@@ -3,7 +3,7 @@
 The package's folders are its architecture; data flows down the list::
 
     model/        names, parameters, anthropometry, kinematics, MJCF -> MuJoCo/MJX
-    physics/      the force laws (one law, NumPy and JAX), the MJX step and rollout, the C reference
+    physics/      the force laws (one law, NumPy and JAX), the MJX step and rollout, the native C plugin
     experiments/  the paper's protocol, simulated experiments, sensor models
     data/         datasets (schema, manifest, validation), CSV import, alignment, trial files, cohorts
     identify/     fitting: residuals, optimisation, uncertainty, multiple shooting, results, report

@@ -8,7 +8,7 @@
    ``coexos-id fit ... --prior`` exactly; params.json, the fitted MJCF and the HTML report are
    written, and every fitted value is compared with the generator's truth and its 95 % interval;
 3. the compensation controller for 10 s against the simulated device (emulated CiA 402 drives on
-   a virtual CAN bus in front of a C-MuJoCo plant), in lock-step, with the identified parameters;
+   a virtual CAN bus in front of the native-engine plant), in lock-step, with the identified parameters;
 4. a summary with the paths of everything written and the wall time of each stage
    (also in ``DIR/timing.json``, read by ``benchmarks/demo/run.py``).
 """
@@ -169,8 +169,9 @@ def _print_fit(result, cfg, rows: list[dict]) -> None:
 
 def _control(params_file: Path, out_dir: Path, seconds: float) -> dict[str, str]:
     from coexos_id.control import session
-    # Lock-step: the plant advances with the bus, so the demo does not depend on the machine's load
-    # (a real-time C-MuJoCo plant falls behind on a busy 2-core machine and trips the watchdog).
+    # Lock-step: the plant advances with the bus, so the demo's figures are the same on every run and
+    # do not depend on the machine's load (in real time the simulated device keeps up, but other busy
+    # processes on a 2-core machine can still delay a 2 ms cycle into the controller's watchdogs).
     res = session.run_session(session.SessionConfig(params_path=params_file, sim=True, duration_s=seconds,
                                                     out_dir=out_dir, overwrite=True, realtime=False))
     timing = res.run.timing()

@@ -6,7 +6,7 @@
   <compiler angle="radian" inertiafromgeom="false" autolimits="false"/>
 
   <option timestep="0.001" jacobian="dense">
-    <flag contact="disable"/>
+    <flag contact="disable" autoreset="disable"/>
   </option>
 
   <statistic extent="0.8" center="0 0.1 -0.15"/>

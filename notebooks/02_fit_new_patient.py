@@ -100,7 +100,7 @@ truth_doc = json.loads((ROOT / "datasets" / "bundled" / "truth.json").read_text(
 p01_truth = {n: e["value"] for n, e in truth_doc["participants"]["P01"]["parameters"].items()}
 if SIZE == "small":
     from coexos_id.physics.forces import default_sim_config
-    from coexos_id.physics.reference import rollout_c
+    from coexos_id.physics import backend
     from coexos_id.physics.sim import Simulator
 
     FITTED = ("tissue.upper_arm.elastic_n_per_m", "shoulder.l0_m")
@@ -112,7 +112,7 @@ if SIZE == "small":
     spec = protocol.experiment("I", plane_deg=90.0, speed_deg_s=90.0, settle_s=0.05, hold_s=0.1)
     q, qd, _ = protocol.reference(spec, sim.dt)
     n = q.shape[0] // sim.substeps * sim.substeps
-    traj = rollout_c(sim, truth, spec.condition(), q[:n], qd[:n], default_sim_config())
+    traj = backend.rollout(sim, truth, spec.condition(), q[:n], qd[:n], default_sim_config())   # native on a CPU
     cols = experiments.trial_columns(sim, traj)
     rng = np.random.default_rng(2)
     for c in ("d1_m", "d2_m", "d3_m"):

@@ -16,17 +16,18 @@
 #
 # A sweep is a TOML file (`fit/sweeps/*.toml`): parameters with ranges or lists, a design (grid,
 # Latin hypercube, Sobol), the experiments and the metrics. `coexos_id.sweep.run` simulates every
-# sample with one jit + vmap program per chunk (sharded over every local device), writes one
-# Parquet table of parameters and metrics, and can resume after a kill; `coexos_id.sweep.plots`
+# sample on the engine `[run] backend` names -- `native` (the C plugin, every (sample, experiment) a
+# lane of `mujoco.rollout` on all cores; nothing compiles) or `mjx` (one jit + vmap program per chunk,
+# sharded over every local device); `auto`, the default, is native on a CPU -- writes one Parquet
+# table of parameters and metrics, and can resume after a kill; `coexos_id.sweep.plots`
 # (what `coexos-id plot-sweep` calls) draws the sensitivities: Spearman rank correlations,
 # metric-against-parameter scatter plots and pairwise heat maps.
 #
 # * `COEXOS_NOTEBOOK_SIZE=full` (the default) runs the design question of `fit/sweeps/p3_spring.toml`
-#   — which P3 spring? — with 64 Sobol samples instead of the file's 4,096 (seconds on a GPU,
-#   a few minutes on two CPU cores);
+#   — which P3 spring? — with 64 Sobol samples instead of the file's 4,096 (seconds with the native
+#   engine on two CPU cores, or with MJX on a GPU);
 # * `small` (the tests) runs a tiny sweep: 6 Latin-hypercube samples of the upper-arm mass and the
-#   P3 stiffness, over very short versions of Experiments I and III. It is the same program the
-#   sweep tests compile, so the two share one entry of the persistent compile cache.
+#   P3 stiffness, over very short versions of Experiments I and III: the sweep tests' file.
 #
 # Outputs in `$COEXOS_NOTEBOOK_OUT` (default `out/notebooks/03_parameter_sweep/`): the sweep folder
 # (`results.parquet`, `manifest.json`), `plots/` and `sensitivity.json` (the tests check its signs).
@@ -61,7 +62,7 @@ print(f"size {SIZE}; outputs in {OUT}")
 
 # %%
 # The small sweep: fit/sweeps/tiny.toml (two 0.34 s trials: settle, ramp to 5 deg, hold,
-# 5 -> 15 -> 5 deg at 90 deg/s), the file tests/test_sweep.py runs too: one compiled program for both.
+# 5 -> 15 -> 5 deg at 90 deg/s), the file tests/test_sweep.py runs too.
 SMALL = (ROOT / "fit" / "sweeps" / "tiny.toml").read_text()
 if SIZE == "small":
     path = OUT / "tiny.toml"
@@ -87,8 +88,9 @@ print("parameters:", ", ".join(f"{a.name}" for a in cfg.parameters))
 res = sweep.run_sweep(cfg, OUT / "sweep", mode="overwrite", progress=False)
 table, meta = files.read_results(OUT / "sweep")
 cols = plots.table_columns(table)
-print(f"{res.plan.n_samples} samples in {res.plan.n_chunks} chunk(s) of {res.plan.chunk_size}: "
-      f"{res.samples_per_s:.2f} samples/s after compiling")
+engine = meta["backend"]
+print(f"{res.plan.n_samples} samples in {res.plan.n_chunks} chunk(s) of {res.plan.chunk_size} on the {engine} "
+      f"engine: {res.samples_per_s:.2f} samples/s{' after compiling' if engine == 'mjx' else ''}")
 print("columns:", ", ".join(table.column_names[:12]), "...")
 
 # %% [markdown]

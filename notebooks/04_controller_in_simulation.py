@@ -17,7 +17,7 @@
 # The compensation controller (gravity of the exoskeleton and the supported arm, drive friction,
 # misalignment: Pinocchio, from the same MJCF and the identified parameters) talks CANopen CiA 402
 # to five drives. Here the drives are emulated (`coexos_id.control.sim`: `canopen` local
-# nodes on a python-can virtual bus in front of a C-MuJoCo plant with a simulated participant) and
+# nodes on a python-can virtual bus in front of the native-engine plant with a simulated participant) and
 # the session runs in **lock-step**: the plant advances one control period per SYNC, so the result
 # does not depend on the machine's load and is the same on every run.
 #

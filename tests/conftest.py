@@ -10,8 +10,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import jax
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -59,14 +57,3 @@ def fast_reference(sim: Simulator, experiment: str = "III", seconds: float = 2.0
     q, qd, _ = protocol.reference(spec, sim.dt)
     n = int(round(seconds / sim.dt)) // sim.substeps * sim.substeps
     return spec, q[:n], qd[:n]
-
-
-@pytest.fixture(scope="session")
-def batched_rollout(sim):
-    """Rollout vmapped over conditions (one compile serves parity and the left/right checks)."""
-    return jax.jit(jax.vmap(sim.rollout, in_axes=(None, 0, None, None, None)))
-
-
-def stack_conditions(specs):
-    conds = [s.condition() for s in specs]
-    return jax.tree.map(lambda *x: np.stack(x), *conds)

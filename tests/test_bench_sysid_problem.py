@@ -1,4 +1,5 @@
-"""The problem of benchmarks/fit_vs_mujoco_sysid is the same for both tools (C MuJoCo only, no JAX compiles)."""
+"""The problems of benchmarks/fit_vs_mujoco_sysid are the same for both tools (C MuJoCo and the native engine
+only, no JAX compiles): Table 1's bare MJCF, Table 2's full model through the plugin."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from coexos_id.model import names
 from coexos_id.physics import forces as physics
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks" / "fit_vs_mujoco_sysid"))
-import problem as PB  # noqa: E402
+import plugin as PL
+import problem as PB
 
 
 @pytest.fixture(scope="module")
@@ -106,3 +108,74 @@ def test_sysid_objective_is_the_weighted_one(truth_model, trials, specs):
     np.testing.assert_allclose(r_sysid, ours, rtol=1e-9, atol=1e-12)
     assert np.linalg.norm(ours) > 3 * np.linalg.norm(
         np.concatenate([((t.sensor - t.sensor_clean) * PB.channel_weights(t)).ravel() for t in trials]))
+
+
+# ---------------------------------------------------------------------------
+# Table 2: the full model through the plugin (plugin.py)
+
+
+@pytest.fixture(scope="module")
+def plugin_problem():
+    """Table 2's set-up on 0.5 s of each trial (the fit problem on the native engine: nothing compiles)."""
+    import plugin_fits as PF
+    return PF.setup(0.5, 5, 1e-6)
+
+
+def test_plugin_targets_are_numeric_slots_and_joint_damping(plugin_problem):
+    from coexos_id.physics.native import engine
+    _, _, _, pb, targets, x0, _ = plugin_problem
+    lay = engine.param_layout()
+    slot = lambda key, i=0: lay[key].start + i
+    expect = {"sliders.P3.stiffness_n_per_m": ((slot("SLIDER_STIFFNESS", 2),), ()),
+              "sliders.P3.coulomb_n": ((slot("SLIDER_COULOMB", 2),), ()),
+              "sliders.P3.viscous_n_s_per_m": ((), (("dof_damping", names.P3),)),
+              "tissue.upper_arm.elastic_n_per_m": ((slot("TISSUE_ELASTIC", 0),), ()),
+              "shoulder.l0_m": ((slot("GIRDLE_L0"),), ())}
+    assert {t.name: (t.slots, t.attributes) for t in targets} == expect
+    # sysid's modifiers write them into the spec it compiles
+    spec = PL.sysid_trials(pb, x0)[0].spec
+    for k, t in enumerate(targets):
+        PL.write_target(spec, t, 1.5 * x0[k])
+    m = spec.compile()
+    numeric = m.numeric_data[m.numeric_adr[m.numeric(engine.PARAMS_FIELD).id]:]
+    for k, t in enumerate(targets):
+        for s in t.slots:
+            assert numeric[s] == pytest.approx(1.5 * x0[k])
+        for _, j in t.attributes:
+            assert m.dof_damping[m.joint(j).dofadr[0]] == pytest.approx(1.5 * x0[k])
+
+
+def test_plugin_spec_compiles_to_the_native_engines_model(plugin_problem):
+    """sysid's MjSpec == engine.native_model + write_native_params: same fields, same rollout bit for bit."""
+    import jax
+
+    from coexos_id.model import params
+    from coexos_id.physics.native import engine
+    _, sim, _, pb, _, x0, _ = plugin_problem
+    tr = jax.tree.map(lambda a: np.asarray(a[1]), pb.batch)
+    base = params.with_values(tr.base, pb.layout.trial_names(), x0, np)
+    native = engine.write_native_params(engine.native_model("right", sim.dt), base, tr.cond, pb.sim_config)
+    trial = PL.sysid_trials(pb, x0)[1]
+    m = trial.spec.compile()
+    for f in ("body_mass", "body_inertia", "body_pos", "body_ipos", "site_pos", "dof_damping", "dof_armature",
+              "numeric_data"):
+        np.testing.assert_array_equal(getattr(m, f), getattr(native, f), err_msg=f)
+    torque, _ = engine.sensor_slices(m)
+    _, y_sysid = engine.rollout_batch(m, trial.initial_state, trial.ctrl[None, :-1], nthread=1)
+    _, y_native = engine.rollout_batch(native, trial.initial_state, trial.ctrl[None, :-1], nthread=1)
+    np.testing.assert_array_equal(y_sysid[..., torque], y_native[..., engine.sensor_slices(native)[0]])
+
+
+def test_plugin_sysid_residual_is_the_fits(plugin_problem):
+    """mujoco.sysid's residual (modify_residual) at the start and at the truth == FitProblem.evaluate's."""
+    pytest.importorskip("absl")
+    import plugin_fits as PF
+
+    from coexos_id.identify import residuals
+    _, _, _, pb, targets, x0, x_truth = plugin_problem
+    pd, residual_fn, counts = PF.sysid_problem(PL.sysid_trials(pb, x0), targets, x0, x_truth, nthread=1)
+    for x in (x0, x_truth):
+        r_sysid = np.concatenate(residual_fn(np.array(x), pd)[0])
+        r_fit = pb.evaluate(residuals.to_unconstrained(x, pb.lo, pb.hi))[0]
+        np.testing.assert_allclose(r_sysid, r_fit, rtol=0, atol=1e-8 * np.max(np.abs(r_fit)))
+    assert counts["rollouts"] == 2 * len(pb.trials)

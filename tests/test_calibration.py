@@ -1,11 +1,11 @@
 """The default parameters reproduce the paper's reported figures (datasets/calibration/README.md)."""
 
-import jax
 import numpy as np
 import pytest
 
 from coexos_id.experiments import protocol
 from coexos_id.experiments import simulate as experiments
+from coexos_id.physics import backend
 from coexos_id.physics.forces import default_sim_config
 from coexos_id.physics.sim import Simulator
 
@@ -16,9 +16,10 @@ def paper_runs(default_params):
     sim = Simulator(substeps=10)
     specs = [protocol.experiment("I")] + list(protocol.experiment_iv_set().values())
     q, qd, phase = protocol.reference(specs[0], sim.dt)
-    # One compiled rollout called per condition: on a CPU a loop beats vmap (and compiles far faster).
-    run = jax.jit(sim.rollout)
-    trajs = [jax.tree.map(np.asarray, run(default_params, s.condition(), q, qd, default_sim_config())) for s in specs]
+    # The native engine (MJX agrees to 1e-9, tests/test_native.py): the four conditions are four lanes of one call.
+    n = len(specs)
+    trajs = backend.rollout_lanes(sim, [default_params] * n, [s.condition() for s in specs], [q] * n, [qd] * n,
+                                  default_sim_config())
     phase = phase[::sim.substeps][: trajs[0].time_s.shape[0]]
     return sim, (lambda k: trajs[k]), phase
 
@@ -48,3 +49,33 @@ def test_experiment_iv_effective_r2_torque(paper_runs):
           f"drop {drop:.1f} % (paper 41.3 %)")
     assert eff["locked"] > 5.0          # the supported arm's weight (N*m): the runs are not vacuous
     assert 0.0 < drop < 41.3            # locked costs more, but far less than the paper measured
+
+
+# ---------------------------------------------------------------------------
+# The simulate entry point on both engines
+
+def test_simulate_gives_the_same_trial_on_native_and_mjx(default_params):
+    """``experiments.simulate`` (what ``coexos-id simulate`` runs) on both backends: the same trajectory to
+    1e-9 of each signal's scale (a short Experiment III: both cuffs strapped, passive joints released)."""
+    spec = protocol.experiment("III", speed_deg_s=90.0, settle_s=0.01, hold_s=0.02, phi_start_deg=5.0,
+                               phi_peak_deg=15.0)
+    sim, nat, phase = experiments.simulate(spec, default_params, backend="native")
+    _, mjx, phase_mjx = experiments.simulate(spec, default_params, backend="mjx")
+    np.testing.assert_array_equal(phase, phase_mjx)
+    for f in ("time_s", "qpos", "qvel", "q_ref", "torque_sensor_nm", "tissue_force_n"):
+        a, b = getattr(nat, f), getattr(mjx, f)
+        assert isinstance(a, np.ndarray) and a.shape == b.shape, f
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.abs(b).max(), err_msg=f)
+    assert np.abs(nat.tissue_force_n).max() > 1.0            # not vacuous: both cuffs carry the arm
+
+
+def test_simulate_command_on_the_native_engine(tmp_path, capsys):
+    from coexos_id.cli import main as cli
+    from coexos_id.data import trialio
+    out = tmp_path / "trial.parquet"
+    assert cli.main(["simulate", "--experiment", "I", "--speed", "90", "--backend", "native", "--out", str(out)]) == 0
+    cols, meta = trialio.read_trial(out)
+    assert meta["source"] == "coexos-id simulate" and cols["time_s"].size > 100
+    assert "P3 travel" in capsys.readouterr().out
+    with pytest.raises(SystemExit):                                                  # not an engine
+        cli.main(["simulate", "--backend", "gpu", "--out", str(out)])

@@ -1,7 +1,8 @@
 """Synthetic cohorts: priors, sensor models, the generator's output and its reproducibility.
 
-One MJX program is compiled for the whole module (1 kHz rollout of a 2.8 s
-trial); three short cohorts of one participant reuse it.
+The cohorts run on the native engine (the default on a CPU: nothing compiles); one MJX program
+(1 kHz rollout of a 2.8 s trial) is compiled for the one test whose subject it is, that both
+engines make the same cohort.
 """
 
 from __future__ import annotations
@@ -183,10 +184,32 @@ def test_sensor_models_in_the_files_match_the_recorded_truth(cohorts):
     assert np.max(np.abs(n.angles_rad - i.angles_rad)) <= lsb / 2 + 1e-12
 
 
+def test_native_and_mjx_make_the_same_cohort(tmp_path):
+    """Two participants x two trials: one native call of four lanes against MJX's loop; ideal sensors, so the
+    files hold the simulated signals (resampled to 100 Hz).  Measured: 1e-12 of each column's scale."""
+    cfg = cohort.CohortConfig(participants=2, seed=5, sensors=sensors.SensorModel.ideal(),
+                              **{**SHORT, "phi_peak_deg": 60.0})          # shorter trials: 45 -> 60 -> 45 deg
+    lines = []
+    nat = cohort.simulate_cohort(cfg, tmp_path / "native", backend="native", progress=lines.append)
+    mjx = cohort.simulate_cohort(cfg, tmp_path / "mjx", backend="mjx", batch="loop")
+    assert lines[-1].startswith("  trials 1-4 of 4:") and "(native)" in lines[-1], lines
+    assert nat.truth.read_bytes() == mjx.truth.read_bytes()
+    ds_n, ds_m = datasets.load(nat.dataset), datasets.load(mjx.dataset)
+    ids = [t.id for t in ds_n.manifest.trials]
+    assert ids == [t.id for t in ds_m.manifest.trials] and len(ids) == 4
+    for t in ds_n.manifest.trials:
+        a, _ = trialio.read_trial(nat.dataset / t.file)
+        b, _ = trialio.read_trial(mjx.dataset / t.file)
+        assert list(a) == list(b)
+        for c in a:
+            np.testing.assert_allclose(a[c], b[c], rtol=0, atol=1e-9 * max(np.abs(b[c]).max(), 1e-12),
+                                       err_msg=f"{t.id} {c}")
+
+
 def test_simulate_cohort_command_refuses_to_overwrite(cohorts, tmp_path, capsys):
     a, _, _ = cohorts
     out = a.dataset.parent
-    argv = ["simulate-cohort", "--participants", "1", "--seed", "11", "--out", str(out)]
+    argv = ["simulate-cohort", "--participants", "1", "--seed", "11", "--out", str(out), "--backend", "native"]
     assert cli.main(argv) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert cli.main(["simulate-cohort", "--participants", "0", "--seed", "1", "--out", str(tmp_path)]) == 2

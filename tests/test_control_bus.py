@@ -130,8 +130,8 @@ def test_frames_late_beyond_the_cycle_are_stale(tmp_path, fast):
 
 
 def test_bus_off_and_send_errors_are_faults(tmp_path, fast):
-    # after the bus-off no feedback comes: every later cycle waits lockstep_wait_s in vain, so the run
-    # ends soon after it (a 2 ms wait made the cycles before it stale on a loaded machine)
+    # after the bus-off no SYNC goes out, and the loop does not wait for feedback that cannot come
+    # (a 2 ms wait made the cycles before it stale on a loaded machine)
     res = run(tmp_path, fast, faults=["bus_off@0.4"], duration=0.5, lockstep_wait_s=0.03)
     kinds = {e.fault for e in res.run.events}
     assert {Fault.SEND_ERROR, Fault.BUS_OFF} <= kinds, [e.line() for e in res.run.events]

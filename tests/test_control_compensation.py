@@ -1,9 +1,9 @@
 """The controller's model: the force laws in NumPy equal to JAX, the GH table, Pinocchio terms against MuJoCo,
-J^T against virtual work, and the rest prediction against the C-MuJoCo plant held by its brakes."""
+J^T against virtual work, and the rest prediction against the simulated device's plant held by its brakes."""
 
+import copy
 import math
 
-import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -17,8 +17,6 @@ from coexos_id.model import kinematics, names
 from coexos_id.model.params import HYSTERESIS_THRESHOLDS_M
 from coexos_id.physics import forcelaws
 from coexos_id.physics import forces as physics
-from coexos_id.physics.reference import ReferenceSimulator
-from coexos_id.physics.sim import Simulator
 
 
 def test_play_update_in_numpy_equals_jax():
@@ -156,34 +154,25 @@ def test_left_side_terms_mirror_the_right(default_params):
         np.testing.assert_allclose(getattr(tl, name), getattr(tr, name), atol=1e-6, err_msg=name)
 
 
-@pytest.fixture(scope="module")
-def plant_sim():
-    return Simulator("right", "male", substeps=1)
-
-
 @pytest.mark.parametrize("case, phi_deg, tol_nm", [("IV_locked", 100.0, 0.5), ("IV_released", 60.0, 0.5),
                                                    ("III", 60.0, 0.5)])
-def test_rest_prediction_matches_the_plant_held_by_its_brakes(plant_sim, default_params, comps, case, phi_deg, tol_nm):
-    """Exoskeleton held still (stiff drives), relaxed arm settled: the torque sensors read what the
-    controller's model predicts (gravity + arm support + misalignment), joint by joint."""
+def test_rest_prediction_matches_the_plant_held_by_its_brakes(default_params, comps, case, phi_deg, tol_nm):
+    """Exoskeleton held still (every drive braked: the stiff position gains), relaxed arm settled: the
+    torque sensors read what the controller's model predicts (gravity + arm support + misalignment),
+    joint by joint."""
+    from coexos_id.control.sim.plant import Plant
     spec, c = comps[case]
-    sim = plant_sim
-    cfg = physics.default_sim_config()
     q0 = np.array([math.radians(spec.plane_deg), math.radians(phi_deg), 0.0, math.radians(180 - spec.elbow_deg), 0.0])
-    ref = ReferenceSimulator(sim, default_params, spec.condition(), cfg)
-    ref.reset(q0)
-    a = list(sim.idx.active_dof)
-    for _ in range(2500):
-        v0 = ref.d.qvel[a].copy()
-        f = ref.step(q0, np.zeros(5))
-    acc = (ref.d.qvel[a] - v0) / sim.dt
-    sensor = np.asarray(physics.sensor_torque_nm(f.drive_torque_nm, v0, acc, jax.tree.map(np.asarray, default_params.device.drives)))
+    plant = Plant(default_params, spec.condition(), spec, torque_noise_nm=0.0, metrics=False)
+    plant.reset(q0)
+    plant.advance(np.zeros(5), 2500)
+    sensor = plant.sensor_reading()
     c.reset()
-    pred = c.rest_torque(ref.d.qpos[list(sim.idx.active_qpos)], n_iter=60)
+    pred = c.rest_torque(plant.q, n_iter=60)
     assert abs(sensor[1]) > 10.0                            # a real load on R2
     np.testing.assert_allclose(pred, sensor, atol=tol_nm)
     # without the arm's support the prediction is off by the arm's weight: the test can fail
-    t = c.terms(ref.d.qpos[list(sim.idx.active_qpos)], np.zeros(5), n_iter=5, advance=False)
+    t = c.terms(plant.q, np.zeros(5), n_iter=5, advance=False)
     assert abs(t.gravity_nm[1] + t.misalignment_nm[1] - sensor[1]) > 5.0
 
 
@@ -272,23 +261,23 @@ def test_virtual_walls_push_back_near_the_position_limits(laws):
     assert tau_out[3] == pytest.approx(j.kp_nm_per_rad * 0.02)
 
 
-def test_adapting_participant_holds_the_task_axis_and_yields_off_it(plant_sim):
+def test_adapting_participant_holds_the_task_axis_and_yields_off_it():
     """The simulated volunteer's shoulder couple: ``active`` is equally stiff about every axis,
     ``adapting`` (paper §5: participants adjust their posture to reduce constraint forces) as stiff
     about the task's elevation axis and ``k_off_task`` about the others (gravity off: the couple is
     the PD alone)."""
-    from coexos_id.control.sim.plant import Participant
+    from coexos_id.control.sim.participant import Participant, strapping_qpos
     spec = protocol.experiment("IV", speed_deg_s=60.0, settle_s=0.2, hold_s=0.3)
-    parts = {kind: Participant(kind, plant_sim, spec) for kind in ("active", "adapting")}
-    m = plant_sim.mj
+    m = copy.copy(model.base_model("right"))            # its gravity is switched off below
+    parts = {kind: Participant(kind, m, spec) for kind in ("active", "adapting")}
     d = mujoco.MjData(m)
-    q_ref, _, _ = protocol.reference(spec, plant_sim.dt)
+    q_ref, _, _ = protocol.reference(spec, float(m.opt.timestep))
     k = int(np.argmax(q_ref[:, 1]))                                   # top of the elevation
     R_des = parts["active"].R_des[k]
     n = parts["adapting"].task_axis
     axial = R_des[:, 2]                                               # the humerus's long axis
     assert abs(n @ axial) < 1e-9 and abs(np.linalg.norm(n) - 1.0) < 1e-12
-    sq = plant_sim.idx.shoulder_qpos
+    sq = int(m.jnt_qposadr[m.joint(names.SHOULDER).id])
     hum = m.body(names.HUMERUS).id
     gravity = m.opt.gravity.copy()
     m.opt.gravity[:] = 0.0
@@ -298,7 +287,7 @@ def test_adapting_participant_holds_the_task_axis_and_yields_off_it(plant_sim):
             rot = np.empty(9)
             mujoco.mju_axisAngle2Quat(quat := np.empty(4), axis, -delta)
             mujoco.mju_quat2Mat(rot, quat)
-            d.qpos[:] = np.asarray(plant_sim.initial_qpos(q_ref[k]))
+            d.qpos[:] = strapping_qpos(m, q_ref[k])
             mujoco.mj_kinematics(m, d)
             R_parent = d.xmat[m.body_parentid[hum]].reshape(3, 3)
             R_q = R_parent.T @ rot.reshape(3, 3) @ R_des              # humerus rotated by -delta about axis

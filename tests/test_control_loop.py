@@ -62,8 +62,9 @@ def watched(tmp_path_factory, fast):
                 _AUDIT["thread"] = None
         loop._run = cycles
     out = tmp_path_factory.mktemp("watched")
+    task_s = len(protocol.reference(SPEC, fast.bus.period_s)[0]) * fast.bus.period_s
     cfg = SessionConfig(params_path=None, mode="passive", profile_path=fast, sim=True, realtime=False, spec=SPEC,
-                        out_dir=out / "s", faults=(FaultSpec.parse("delay@0:0.003"),))
+                        duration_s=task_s + 0.2, out_dir=out / "s", faults=(FaultSpec.parse("delay@0:0.003"),))
     res = run_session(cfg, on_ready=on_ready)
     return res, seen
 

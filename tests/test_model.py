@@ -11,7 +11,7 @@ from coexos_id.experiments import protocol
 from coexos_id.model import build as model
 from coexos_id.model import names
 from coexos_id.model.anthropometry import reference_segments, segments_table
-from coexos_id.physics.reference import ReferenceSimulator
+from coexos_id.physics.native import engine
 
 SCENES = ["coexos.xml", "arm.xml", "scene.xml"]
 
@@ -36,13 +36,17 @@ def test_scene_with_physics_steps_2s_without_warning(side, sim_config, default_p
     sim = Simulator(side, substeps=5)
     spec = protocol.experiment("IV", speed_deg_s=60.0, settle_s=0.1)
     q, qd, _ = protocol.reference(spec, sim.dt)
-    ref = ReferenceSimulator(sim, default_params, spec.condition(), sim_config)
-    ref.reset(q[0])
+    m = engine.native_model(side, sim.dt)
+    engine.write_native_params(m, default_params, spec.condition(), sim_config)
+    d = mujoco.MjData(m)
+    mujoco.mj_setState(m, d, engine.initial_state(m, sim.initial_qpos(q[0], np)), engine.STATE_SPEC)
     for i in range(2000):
-        ref.step(q[i], qd[i])
-    assert not ref.warnings(), ref.warnings()
+        d.ctrl[:] = engine.controls(q[i], qd[i])
+        mujoco.mj_step(m, d)
+    warnings = {mujoco.mjtWarning(i).name: int(w.number) for i, w in enumerate(d.warning) if w.number}
+    assert not warnings, warnings
     # the drives followed the reference: R2 within 1 deg
-    assert abs(ref.d.qpos[sim.idx.active_qpos[1]] - q[1999, 1]) < np.radians(1.0)
+    assert abs(d.qpos[sim.idx.active_qpos[1]] - q[1999, 1]) < np.radians(1.0)
 
 
 def test_model_has_the_papers_joints():

@@ -1,4 +1,5 @@
-"""The native engine (C plugin ``coexos.physics``) against the Python C-MuJoCo reference and MJX.
+"""The native engine (C plugin ``coexos.physics``) against the tests' C oracle; state, threads, the library,
+the scene, ``view``.  Parity with MJX over whole trials is in ``test_parity.py``.
 
 Deviations are measured relative to each quantity's largest magnitude over the trial
 (``max|native - other| / max|other|``); float64 throughout.
@@ -11,15 +12,14 @@ import os
 import subprocess
 import sys
 
-import jax
 import mujoco
 import numpy as np
+import c_reference
 import pytest
-from conftest import SUBSTEPS, fast_reference, stack_conditions
+from conftest import SUBSTEPS, fast_reference
 
 from coexos_id.cli import main as cli
 from coexos_id.model import names
-from coexos_id.physics import reference
 from coexos_id.physics.native import build, library, scene
 from coexos_id.physics.native import engine as native
 from coexos_id.physics.sim import Simulator
@@ -54,32 +54,32 @@ def models(sims):
 
 @pytest.mark.parametrize("side", ("right", "left"))
 @pytest.mark.parametrize("case", CASES, ids=["I", "II", "III", "IV-locked", "IV-released"])
-def test_native_matches_reference(sims, models, side, case, default_params, sim_config):
-    """Native vs ``reference.rollout_c`` (the JAX forces called from Python each step)."""
+def test_native_matches_the_c_oracle_over_a_whole_trial(sims, models, side, case, default_params, sim_config):
+    """Native vs C MuJoCo stepped with the JAX force law from Python (``c_reference.rollout_c``) over
+    every phase of a trial (3.85 s: settle, ramps, holds, return), every condition, both arms: the
+    plugin computes the force law exactly (MJX's own numerics differ more: test_parity.py)."""
     experiment, kw = case
     sim = sims[side]
-    spec, q, qd = fast_reference(sim, experiment, seconds=0.4, elbow_deg=150.0, **kw)
+    spec, q, qd = fast_reference(sim, experiment, seconds=60.0, elbow_deg=150.0, **kw)
+    assert q.shape[0] * sim.dt > 3.8                      # the whole trial (fast_reference cuts at 60 s)
     cond = spec.condition()
-    c = reference.rollout_c(sim, default_params, cond, q, qd, sim_config)
+    c = c_reference.rollout_c(sim, default_params, cond, q, qd, sim_config)
     nat = native.rollout(sim, default_params, cond, q, qd, sim_config, m=models[side])
-    assert_traj_close(nat, c)
-    # not vacuous: the drives carry load and every strapped cuff transmits force
+    # Until the sliders' first breakaways the two agree to rounding; each stick-slip transition then
+    # amplifies a rounding difference about 100-fold (measured: 1e-15 -> 1e-13 -> 1e-11 -> 1e-9 over
+    # Experiment I's 3.85 s), as it would between any two implementations of the same friction law.
+    first = int(round(1.0 / sim.log_dt))
+    assert_traj_close(dataclasses.replace(nat, **{f: getattr(nat, f)[:first] for f in FIELDS}),
+                      dataclasses.replace(c, **{f: getattr(c, f)[:first] for f in FIELDS}), rel=1e-12)
+    assert_traj_close(nat, c, rel=1e-6)
+    # not vacuous: the drives carry load, exactly the strapped cuffs transmit force, locks hold
     assert np.abs(c.torque_sensor_nm).max() > 1.0
     for k, strapped in enumerate(np.asarray(cond.strapped)):
         assert (np.abs(c.tissue_force_n[:, k]).max() > 0.1) == bool(strapped)
-
-
-def test_native_matches_mjx(sim, models, default_params, sim_config, batched_rollout):
-    """Native vs the MJX rollout over the 2 s trials of test_parity (same compiled program)."""
-    specs, q, qd = [], None, None
-    for e in ("III", "IV"):
-        spec, q, qd = fast_reference(sim, e, seconds=2.0, elbow_deg=150.0)
-        specs.append(spec)
-    out = jax.tree.map(np.asarray, batched_rollout(default_params, stack_conditions(specs), q, qd, sim_config))
-    for k, spec in enumerate(specs):
-        nat = native.rollout(sim, default_params, spec.condition(), q, qd, sim_config, m=models["right"])
-        assert_traj_close(nat, jax.tree.map(lambda x, k=k: x[k], out))
-    assert np.ptp(out.qpos[0][:, list(sim.idx.slider_qpos)][:, 2]) > 5e-3    # P3 slid: released physics ran
+    sliders = c.qpos[:, list(sim.idx.slider_qpos)]
+    for j, locked in enumerate(np.asarray(cond.lock)[:4]):
+        if locked:
+            assert np.ptp(sliders[:, j]) < 1e-3
 
 
 def _trial(sim, m, p, cfg, experiment="III", seconds=0.3, **kw):
@@ -182,10 +182,10 @@ def test_writer_changes_rollout_like_a_fresh_model(sim, default_params, sim_conf
     np.testing.assert_array_equal(sens_b, sens_f)
     assert rel_dev(s_b, s_a) > 1e-6
 
-    # the condition is a parameter too: locking through the writer = the reference's locked trial
+    # the condition is a parameter too: locking through the writer = the oracle's locked trial
     spec, q, qd = fast_reference(sim, "IV", seconds=0.2, elbow_deg=150.0)
     nat = native.rollout(sim, p_b, spec.condition(), q, qd, sim_config, m=m)
-    assert_traj_close(nat, reference.rollout_c(sim, p_b, spec.condition(), q, qd, sim_config))
+    assert_traj_close(nat, c_reference.rollout_c(sim, p_b, spec.condition(), q, qd, sim_config))
 
 
 # ---------------------------------------------------------------------------

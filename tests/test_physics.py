@@ -82,7 +82,7 @@ def test_girdle_pulls_towards_eq5():
 def test_generalized_forces_under_strict_rank_promotion(sim, default_params, sim_config):
     """Our maths has no implicit broadcasting (checked like equinox does)."""
     from coexos_id.experiments import protocol
-    from coexos_id.physics.reference import ReferenceSimulator
+    from c_reference import ReferenceSimulator
     spec = protocol.experiment("III")
     ref = ReferenceSimulator(sim, default_params, spec.condition(), sim_config)
     ref.reset(np.zeros(5))

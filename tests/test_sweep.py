@@ -1,16 +1,17 @@
-"""Sweeps end to end: physics in the table, sharded == one device, kill + resume, plots.
+"""Sweeps end to end: physics in the table, MJX sharded == native, kill + resume, plots.
 
-Compiled programs are few and shared: one single-device program (chunks of 2)
-serves the reference run, the resume after a kill and the finished-sweep
-checks; the four-device run (``--xla_force_host_platform_device_count=4``
-must be set before JAX starts, so it runs in a subprocess) compiles its own,
-in parallel with the reference run.  The killed subprocess loads the
-reference program from the persistent compile cache.
+The reference run, the kill and resume and the finished-sweep checks run on the native backend
+(the default on a CPU: nothing compiles).  MJX is compiled once, for the one test whose subject
+it is: the four-device run (``--xla_force_host_platform_device_count=4`` must be set before JAX
+starts, so it runs in a subprocess, started first so it compiles while the rest runs), whose
+sharded, padded chunks must give the native results: the two engines agree to about 3e-11 of each
+value in float64 (measured on the tiny sweep), held here to 1e-9.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import os
 import signal
 import subprocess
@@ -34,8 +35,9 @@ from coexos_id.sweep.metrics import metric_names
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = os.environ.get("COEXOS_JAX_CACHE", str(ROOT / ".jax_cache"))
 
-# The smallest sweep (two 0.34 s trials, 6 samples), shared with notebooks/03 so both compile one program.
+# The smallest sweep (two 0.34 s trials, 6 samples), shared with notebooks/03; run.backend = auto (native).
 CONFIG = (ROOT / "fit" / "sweeps" / "tiny.toml").read_text()
+MJX_CONFIG = CONFIG.replace("[run]\n", '[run]\nbackend = "mjx"\n')
 
 # The killed run: the process dies by SIGKILL right after chunk 0's files are in place, while
 # chunk 1 is already running on the device.
@@ -60,14 +62,16 @@ def _env(**extra) -> dict:
 def workdir(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("sweep")
     (d / "tiny.toml").write_text(CONFIG)
+    (d / "tiny_mjx.toml").write_text(MJX_CONFIG)
     return d
 
 
 @pytest.fixture(scope="module")
 def sharded_proc(workdir):
-    """The CLI on four CPU devices, chunks of 4 (the last one padded), started first: it compiles in parallel."""
+    """The CLI on four CPU devices with MJX, chunks of 4 (the last one padded), started first: it compiles
+    while the native runs go on."""
     flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
-    proc = subprocess.Popen([sys.executable, "-m", "coexos_id.cli", "sweep", str(workdir / "tiny.toml"),
+    proc = subprocess.Popen([sys.executable, "-m", "coexos_id.cli", "sweep", str(workdir / "tiny_mjx.toml"),
                              "--out", str(workdir / "four"), "--chunk-size", "4"],
                             env=_env(XLA_FLAGS=flags), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
@@ -79,8 +83,8 @@ def sharded_proc(workdir):
 
 @pytest.fixture(scope="module")
 def run_and_kill(workdir, sharded_proc):
-    """In-process run on one device, then the killed run started in the background (it loads the
-    program just compiled from the persistent cache, while the four-device run is still going)."""
+    """In-process native run, then the killed native run started in the background (while the
+    four-device MJX run is still going)."""
     cfg = load_config(workdir / "tiny.toml")
     log = io.StringIO()
     res = sweep.run_sweep(cfg, workdir / "one", stream=log)
@@ -96,7 +100,7 @@ def run_and_kill(workdir, sharded_proc):
 
 @pytest.fixture(scope="module")
 def reference(run_and_kill):
-    """(result, table columns, table metadata) of the one-device run."""
+    """(result, table columns, table metadata) of the native run."""
     return run_and_kill[0]
 
 
@@ -140,22 +144,30 @@ def test_trajectories_agree_with_the_metrics(reference, workdir):
     assert valid[1].sum() == 25 < valid[0].sum()          # III cut at 0.25 s, padded to I's length
 
 
-def test_four_devices_give_the_one_device_results(reference, sharded_proc, workdir):
+def test_mjx_on_four_devices_gives_the_native_results(reference, sharded_proc, workdir):
+    """The MJX program sharded over four devices (padded last chunk) against the native engine: the same
+    table and trajectories (rtol 1e-9; measured 3e-11 at worst, in small reaction torques)."""
     out, _ = sharded_proc.communicate(timeout=600)
     assert sharded_proc.returncode == 0, out
     assert "4 device(s)" in out and "computed 2 chunk(s)" in out
-    _, cols, _ = reference
+    _, cols, meta_native = reference
     table, meta = files.read_results(workdir / "four")
-    assert meta["chunk_size"] == 4
+    assert meta["chunk_size"] == 4 and meta["backend"] == "mjx" and meta_native["backend"] == "native"
+    assert meta["digest"] == meta_native["digest"] and table.column_names == list(cols)
     for c, ref in cols.items():
         got = table.column(c).to_numpy()
         if ref.dtype == bool or c == "sample" or c in meta["parameters"]:
             np.testing.assert_array_equal(got, ref, err_msg=c)
         else:
-            np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12, err_msg=c)
+            np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-15, err_msg=c)
     g1 = zarr.open_group(str(workdir / "one" / "trajectories.zarr"), mode="r")
     g4 = zarr.open_group(str(workdir / "four" / "trajectories.zarr"), mode="r")
-    np.testing.assert_allclose(g4["d_m"][:], g1["d_m"][:], rtol=0, atol=1e-12)
+    valid = g1["valid"][:]
+    np.testing.assert_array_equal(valid, g4["valid"][:])
+    for name in ("d_m", "angle_rad", "torque_nm", "tissue_force_n"):
+        for e in range(valid.shape[0]):          # beyond an experiment's horizon the engines pad differently
+            a, b = g1[name][:, e][:, valid[e]], g4[name][:, e][:, valid[e]]
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.abs(b).max(), err_msg=name)
 
 
 def test_a_killed_sweep_resumes_without_recomputing(run_and_kill, workdir):
@@ -188,6 +200,22 @@ def test_finished_sweep_resume_is_a_no_op_and_changed_config_is_refused(referenc
     changed.write_text(CONFIG.replace("[50.0, 500.0]", "[60.0, 500.0]"))
     with pytest.raises(SweepConfigError, match="not the configuration this sweep was started with"):
         sweep.run_sweep(load_config(changed), workdir / "one", mode="resume")
+
+
+def test_resume_refuses_another_backend(tmp_path):
+    """The engines agree only to rounding: a sweep started on one is not finished on the other."""
+    (tmp_path / "mjx.toml").write_text(MJX_CONFIG)
+
+    def interrupt(k):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(load_config(ROOT / "fit" / "sweeps" / "tiny.toml"), tmp_path / "s", progress=False,
+                        on_chunk=interrupt)
+    assert json.loads((tmp_path / "s" / files.MANIFEST).read_text())["backend"] == "native"
+    with pytest.raises(SweepConfigError, match=r'\[run\] backend: .* started on the native backend .* '
+                                               r'backend = "native"'):
+        sweep.run_sweep(load_config(tmp_path / "mjx.toml"), tmp_path / "s", mode="resume", progress=False)
 
 
 def test_resume_refuses_changed_base_parameters(reference, tmp_path):

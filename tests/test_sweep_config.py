@@ -20,6 +20,7 @@ from coexos_id.physics.sim import Trajectory
 from coexos_id.sweep import config as sc
 from coexos_id.sweep import design, plan
 from coexos_id.sweep import metrics as sm
+from coexos_id.sweep import schema
 from coexos_id.sweep import run as sweep
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -81,6 +82,7 @@ def test_good_config_parses():
     ('design = "lhs"', 'design = "grid"', "[sweep] n_samples", "remove n_samples"),
     ('design = "lhs"', 'design = "halton"', "[sweep] design", "choose one of"),
     ("x64 = true", "x64 = true\nchunk_size = 0", "[run] chunk_size", "integer >= 1"),
+    ("x64 = true", 'x64 = true\nbackend = "gpu"', "[run] backend", "choose one of"),
     ("x64 = true", "x64 = true\nmemory_fraction = 2.0", "[run] memory_fraction", "must be <= 0.95"),
     ("seed = 3", "seed = 3\nsubsteps = 0", "[sweep] substeps", "must be >= 1"),
     ("[run]", "[runn]", "runn", "unknown key"),
@@ -116,12 +118,43 @@ def test_example_configs_load():
 # ---------------------------------------------------------------------------
 # Memory: refused before any compile
 
-def small_problem_config(extra_run: str) -> sc.SweepConfig:
-    return parse(GOOD.replace("x64 = true", "x64 = true\n" + extra_run))
+def small_problem_config(extra_run: str, backend: str = "auto") -> sc.SweepConfig:
+    return parse(GOOD.replace("x64 = true", f'x64 = true\nbackend = "{backend}"\n' + extra_run))
 
 
-def test_chunk_too_large_for_memory_is_refused_before_compute(tmp_path):
-    cfg = small_problem_config("chunk_size = 100000\nmemory_limit_gb = 1.0")
+def test_backend_choices_are_the_engines():
+    from coexos_id.physics import backend
+    assert sc.RunSettings().backend == "auto" and schema.BACKENDS == backend.BACKENDS
+    cpu = jax.default_backend() == "cpu"
+    assert plan.build_inputs(parse(GOOD)).backend == backend.resolve("auto") == ("native" if cpu else "mjx")
+
+
+def test_code_digest_covers_the_native_engine(tmp_path):
+    """A changed plugin source (or any engine module) makes a resume refuse; a changed docstring does not."""
+    import shutil
+
+    from coexos_id.sweep import files
+    pkg = tmp_path / "coexos_id"
+    shutil.copytree(ROOT / "coexos_id", pkg, ignore=shutil.ignore_patterns("*.so", "__pycache__"))
+    shutil.copytree(ROOT / "models", tmp_path / "models")
+    assert files.code_digest(pkg) == files.code_digest()
+    c = pkg / "physics" / "native" / "coexos_plugin.c"
+    c.write_text(c.read_text() + "\n/* an edit */\n")
+    assert files.code_digest(pkg) != files.code_digest()
+    shutil.copy(ROOT / "coexos_id" / "physics" / "native" / "coexos_plugin.c", c)
+    for name in ("physics/backend.py", "physics/native/engine.py", "sweep/native.py"):
+        f = pkg / name
+        text = f.read_text()
+        f.write_text(text.replace('"""', '"""Edited. ', 1))
+        assert files.code_digest(pkg) == files.code_digest(), name          # a docstring only
+        f.write_text(text + "\nEDITED = 1\n")
+        assert files.code_digest(pkg) != files.code_digest(), name
+        f.write_text(text)
+
+
+@pytest.mark.parametrize("backend", ["native", "mjx"])
+def test_chunk_too_large_for_memory_is_refused_before_compute(tmp_path, backend):
+    cfg = small_problem_config("chunk_size = 100000\nmemory_limit_gb = 1.0", backend)
     with pytest.raises(sc.SweepConfigError) as e:
         sweep.run_sweep(cfg, tmp_path / "out")
     msg = str(e.value)
@@ -134,24 +167,37 @@ def test_chunk_too_large_for_memory_is_refused_before_compute(tmp_path):
     assert pl.per_device * pl.bytes_per_sample <= pl.usable_bytes_per_device
 
 
-def test_one_sample_too_large_is_refused(tmp_path):
-    cfg = small_problem_config("memory_limit_gb = 1e-6")
+@pytest.mark.parametrize("backend", ["native", "mjx"])
+def test_one_sample_too_large_is_refused(tmp_path, backend):
+    cfg = small_problem_config("memory_limit_gb = 1e-6", backend)
     with pytest.raises(sc.SweepConfigError, match="one sample needs about"):
         sweep.run_sweep(cfg, tmp_path / "out")
 
 
-def test_auto_chunks_fit_memory_and_balance_padding():
-    cfg = small_problem_config("memory_limit_gb = 0.05\nmax_chunk_size = 100000")
+@pytest.mark.parametrize("backend", ["native", "mjx"])
+def test_auto_chunks_fit_memory_and_balance_padding(backend):
+    cfg = small_problem_config("memory_limit_gb = 0.05\nmax_chunk_size = 100000", backend)
     inputs = plan.build_inputs(cfg)
-    devices = jax.devices() * 4        # planning only: four "devices" of this memory
+    devices = jax.devices() * 4        # planning only: four "devices" of this memory (MJX; native: threads)
     pl = plan.plan_chunks(inputs, 1000, devices)
     assert pl.per_device * pl.bytes_per_sample <= pl.usable_bytes_per_device
-    assert pl.chunk_size % 4 == 0 and pl.n_chunks * pl.chunk_size - 1000 < pl.chunk_size
+    assert pl.n_devices == (1 if backend == "native" else 4)
+    assert pl.chunk_size % pl.n_devices == 0 and pl.n_chunks * pl.chunk_size - 1000 < pl.chunk_size
     # the full protocol needs more per sample than a trimmed one: the trajectory dominates
     full = plan.bytes_per_sample(inputs)
     short = plan.bytes_per_sample(plan.build_inputs(parse(GOOD.replace(
-        'name = "I"', 'name = "I"\nseconds = 5.0\nphi_start_deg = 5.0\nphi_peak_deg = 20.0\nsettle_s = 0.1'))))
+        'name = "I"', 'name = "I"\nseconds = 5.0\nphi_start_deg = 5.0\nphi_peak_deg = 20.0\nsettle_s = 0.1')
+        .replace("x64 = true", f'x64 = true\nbackend = "{backend}"'))))
     assert full > 2 * short
+
+
+def test_native_default_chunks_are_a_few_samples_per_thread():
+    from coexos_id.physics import backend
+    inputs = plan.build_inputs(small_problem_config("", "native"))
+    pl = plan.plan_chunks(inputs, 100_000, jax.devices())
+    threads = backend.default_threads(1 << 30)
+    assert pl.n_devices == 1 and pl.chunk_size <= plan.NATIVE_CHUNK_PER_THREAD * threads
+    assert pl.n_chunks * pl.chunk_size - 100_000 < pl.chunk_size
 
 
 def test_cli_reports_config_errors_in_one_line(tmp_path, capsys):
@@ -163,13 +209,23 @@ def test_cli_reports_config_errors_in_one_line(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_cli_check_prints_the_plan_and_computes_nothing(tmp_path, capsys):
+@pytest.mark.parametrize("backend", ["native", "mjx"])
+def test_cli_check_prints_the_plan_and_computes_nothing(tmp_path, capsys, backend):
     good = tmp_path / "good.toml"
-    good.write_text(GOOD)
+    good.write_text(GOOD.replace("x64 = true", f'x64 = true\nbackend = "{backend}"'))
     assert cli.main(["sweep", str(good), "--out", str(tmp_path / "o"), "--check"]) == 0
     out = capsys.readouterr().out
-    assert "8 samples x 1 experiment(s)" in out and "1 chunk(s) of 8 samples on 1 device(s)" in out
+    where = "the native engine (" if backend == "native" else "1 device(s)"
+    assert "8 samples x 1 experiment(s)" in out and f"1 chunk(s) of 8 samples on {where}" in out, out
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_devices_apply_to_mjx_only(tmp_path, capsys):
+    good = tmp_path / "good.toml"
+    good.write_text(GOOD.replace("x64 = true", 'x64 = true\nbackend = "native"'))
+    assert cli.main(["sweep", str(good), "--out", str(tmp_path / "o"), "--devices", "1", "--check"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--devices" in err[0] and 'backend = "mjx"' in err[0], err
 
 
 # ---------------------------------------------------------------------------
@@ -251,7 +307,9 @@ def test_masked_reductions():
                                [[0.01, 0.0, 0.01]], atol=1e-15)
 
 
-def test_trial_metrics_on_a_synthetic_trajectory():
+@pytest.mark.parametrize("xp", [jnp, np], ids=["jax", "numpy"])
+def test_trial_metrics_on_a_synthetic_trajectory(xp):
+    """The same functions on JAX arrays (the MJX program) and NumPy arrays (the native backend)."""
     T, nq = 20, 8
     lay = sm.MetricLayout(slider_qpos=(0, 1, 2, 3), active_qpos=(4, 5, 6, 7, 0), passive_qpos=(0, 1, 2, 3, 4, 5),
                           passive_lo=(-0.05,) * 4 + (-1.0,) * 2, passive_hi=(0.05, 0.05, 0.12, 0.1, 1.0, 1.0),
@@ -263,11 +321,13 @@ def test_trial_metrics_on_a_synthetic_trajectory():
     torque[:, 1] = 2.0
     force = np.zeros((T, 2, 3))
     force[:, 0, :] = [3.0, 0.0, 4.0]
-    traj = Trajectory(jnp.arange(T) * 0.01, jnp.asarray(qpos), jnp.zeros((T, nq)), jnp.zeros((T, 5)),
-                      jnp.asarray(torque), jnp.asarray(force))
+    traj = Trajectory(xp.arange(T) * 0.01, xp.asarray(qpos), xp.zeros((T, nq)), xp.zeros((T, 5)),
+                      xp.asarray(torque), xp.asarray(force))
     phase = np.where(np.arange(T) < 5, 2, 3)
     valid = np.arange(T) < 18                    # the last two samples are padding
-    out = np.asarray(sm.trial_metrics(traj, jnp.asarray(phase), jnp.asarray(valid), jnp.array([3, 4, 5]), lay))
+    out = sm.trial_metrics(traj, xp.asarray(phase), xp.asarray(valid), xp.asarray([3, 4, 5]), lay)
+    assert isinstance(out, np.ndarray) == (xp is np)          # NumPy in, NumPy out: no JAX call
+    out = np.asarray(out)
     m = dict(zip(sm.metric_names(sc.METRIC_GROUPS), out))
     assert m["d1_max_m"] == 0.0 and m["d3_max_m"] == pytest.approx(0.15 * 17 / 19)
     assert m["torque_R2_peak_nm"] == m["torque_R2_rms_nm"] == 2.0 and m["torque_R1_rms_nm"] == 0.0
@@ -276,9 +336,11 @@ def test_trial_metrics_on_a_synthetic_trajectory():
     n_over = int(np.sum(valid & (phase == 3) & (qpos[:, 2] > 0.12)))
     assert m["range_violation_time_s"] == pytest.approx(0.01 * n_over) and n_over > 0
     assert m["diverged"] == 0.0
+    rec = sm.trajectory_record(traj, lay, 2)
+    assert rec["d_m"].shape == (10, 4) and isinstance(rec["d_m"], np.ndarray) == (xp is np)
     qpos[10, 1] = np.nan
-    traj = Trajectory(traj.time_s, jnp.asarray(qpos), traj.qvel, traj.q_ref, traj.torque_sensor_nm, traj.tissue_force_n)
-    out = np.asarray(sm.trial_metrics(traj, jnp.asarray(phase), jnp.asarray(valid), jnp.array([3, 4, 5]), lay))
+    traj = Trajectory(traj.time_s, xp.asarray(qpos), traj.qvel, traj.q_ref, traj.torque_sensor_nm, traj.tissue_force_n)
+    out = np.asarray(sm.trial_metrics(traj, xp.asarray(phase), xp.asarray(valid), xp.asarray([3, 4, 5]), lay))
     assert out[-1] == 1.0 and np.isnan(out[:-1]).all()
 
 
@@ -287,3 +349,22 @@ def test_metric_names_carry_units():
         assert n == "diverged" or n.endswith(("_m", "_nm", "_n", "_rad", "_s", "_m_rad")), n
     assert {f"range_excess_{j}_{'m' if j in names.SLIDERS else 'rad'}" for j in names.PASSIVE_JOINTS} <= set(
         sm.metric_names(["range"]))
+
+
+def test_native_param_setter_is_with_values():
+    """The native executor's fast per-sample parameter sets equal ``params.with_values`` for every kind of
+    entry (scalars, per-joint vectors, the hysteresis bank's 2-D array, a parameter file's base)."""
+    from coexos_id.model import params
+    from coexos_id.sweep import native
+    base = params.from_flat({"sliders.P1.coulomb_n": 5.0})
+    every = params.flat_names(base)
+    names = ("drives.R2.balance_r2_nm", "tissue.forearm.hysteresis_1000um_n_per_m", "arm.upper_arm_mass_kg",
+             "sliders.P3.stiffness_n_per_m", "drives.R4.coulomb_nm")
+    assert set(names) <= set(every)
+    setter = native.param_setter(base, names)
+    for k in range(3):
+        v = 1.0 + np.arange(len(names)) + 10.0 * k
+        got, want = setter(v), params.with_values(base, names, v, xp=np)
+        assert params.to_flat(got) == params.to_flat(want)
+        assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(got))
+    assert params.to_flat(base)["sliders.P1.coulomb_n"] == 5.0                 # the base is not written

@@ -1,20 +1,28 @@
 """Controller benchmark: loop timing at 1 kHz, and compensation quality on the paper's elevation task.
 
-    .venv/bin/python benchmarks/controller_loop/run.py            # everything (~10 min on 2 cores)
-    .venv/bin/python benchmarks/controller_loop/run.py --timing   # part A only
+    .venv/bin/python benchmarks/controller_loop/run.py            # everything (~30 min on 2 cores)
+    .venv/bin/python benchmarks/controller_loop/run.py --timing   # part A only (A1, A2, A3)
+    .venv/bin/python benchmarks/controller_loop/run.py --realtime-sim   # part A3 only
     .venv/bin/python benchmarks/controller_loop/run.py --quality  # part B only
 
 A. Timing at 1 kHz over --seconds (60) of wall clock, side by side:
    A1  the control law + safety filter + RPDO packing alone, paced at 1 kHz (no bus): compensated
-       (passive mode: gravity, arm support, friction, misalignment -- the quasi-static equilibrium
-       estimate with one Newton step per cycle) against PD only (feed-forward off).
+       (passive mode: gravity, arm support, friction, misalignment -- the quasi-static model, one
+       Newton step of its equilibrium estimate, refreshed at 250 Hz after the cycle's RPDOs as the
+       loop does, gravity and friction every cycle) against PD only (feed-forward off).
    A2  the whole loop on a python-can bus (SYNC, TPDO wait, law, safety, RPDOs, master heartbeat,
        BLF log) against the five emulated drives on python-can's virtual bus, with the light stand-in
        plant (no physics) so that what is timed is the controller, at 1 kHz and at the profile's 500 Hz.
    Figures: compute per cycle (feedback in -> RPDOs out) p50/p99/max, wake-up lateness, cycles whose
    RPDOs left after the next SYNC was due (deadline misses), cycles without fresh feedback.
+   A3  ``control --sim`` in real time at the profile's 500 Hz: the simulated device (emulated drives +
+       the native-engine plant, relaxed participant) in its own process behind the socketcand hub,
+       the controller in passive mode on Experiment IV for --seconds of run phase, with the
+       profile's own watchdogs (a stale-feedback, heartbeat or overrun fault ends the session, as
+       it would on the device): normal scheduling, and ``--rt-priority`` (SCHED_FIFO 10) where
+       allowed.  Figures as A2 over the run phase, plus how the session ended.
 
-B. Compensation quality in simulation (lock-step, C-MuJoCo plant with the default parameters as the
+B. Compensation quality in simulation (lock-step, the native-engine plant with the default parameters as the
    truth and the controller's model): Experiment IV (90 deg plane, elbow extended, 45 -> 120 -> 45 deg
    at 15 deg/s), passive joints locked and released.
    transparent  an active participant performs the task, the device follows: uncompensated (zero
@@ -56,6 +64,15 @@ def _cpu() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown CPU"
+
+
+def _uptime() -> str:
+    """``uptime``'s line (the machine's load), or the load averages where there is no ``uptime``."""
+    import subprocess
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "load average: " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def _stats(x) -> dict:
@@ -101,6 +118,7 @@ def time_law(seconds: float, feedforward: bool, hz: float = 1000.0) -> dict:
         end = time.perf_counter()
         compute[k], late[k] = end - wake, wake - tick
         del frames
+        law.refresh(q)                    # the model refresh, after the RPDOs (as the loop does)
     return {"cycles": n, "compute": _stats(compute), "late": _stats(late),
             "deadline_misses": int(((late + compute) > T).sum()), "faults": [e.line() for e in safety.events]}
 
@@ -136,6 +154,61 @@ def time_bus_loop(seconds: float, hz: float = 1000.0, bus_log: bool = True) -> d
     return out
 
 
+# ---------------------------------------------------------------------------- A3
+
+def time_realtime_sim(seconds: float, rt_priority: int | None = None) -> dict:
+    from coexos_id.control.profile import load_profile
+    from coexos_id.control.session import SessionConfig, run_session
+    from coexos_id.experiments import protocol
+    prof = load_profile(real_bus=False)
+    t0 = time.time()
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run_session(SessionConfig(params_path=None, mode="passive", profile_path=prof, sim=True, realtime=True,
+                                        spec=protocol.experiment("IV"), duration_s=seconds, out_dir=Path(tmp) / "s",
+                                        write_trial=False, rt_priority=rt_priority))
+    r = res.run
+    run = r.column("phase") == 2
+    T = prof.bus.period_s
+    out = {"rt_priority": rt_priority, "wall_s": time.time() - t0, "cycles": int(run.sum()),
+           "planned_cycles": int(round(seconds / T)), "all_cycles": len(r.column("phase")),
+           "events": res.summary["safety_events"][:3], "skipped_ticks": r.skipped_ticks}
+    if run.any():
+        out.update(compute=_stats(r.column("compute_s")[run]), late=_stats(r.column("late_s")[run]),
+                   cycle_end=_stats(r.column("end_s")[run]), deadline_misses=int((r.column("end_s")[run] > T).sum()),
+                   stale_cycles=int((r.column("fresh")[run] < 0.5).sum()))
+    return out
+
+
+def _print_a3(a3: dict) -> None:
+    print(f"{'A3 control --sim, 500 Hz, real watchdogs':46s}{'p50 us':>9}{'p99 us':>9}{'misses':>9}{'stale':>7}"
+          f"{'run':>7}{'of':>7}")
+    for name, r in a3.items():
+        if "skipped" in r:
+            print(f"  {name}: not run ({r['skipped']})")
+            continue
+        if "compute" in r:
+            c = r["compute"]
+            print(f"  {name:44s}{c['p50_us']:9.0f}{c['p99_us']:9.0f}{r['deadline_misses']:9d}{r['stale_cycles']:7d}"
+                  f"{r['cycles']:7d}{r['planned_cycles']:7d}")
+            print(f"    RPDOs out p50/p99 {r['cycle_end']['p50_us']:.0f}/{r['cycle_end']['p99_us']:.0f} us after the "
+                  f"SYNC was due; wake-up lateness p50/p99 {r['late']['p50_us']:.0f}/{r['late']['p99_us']:.0f} us; "
+                  f"{r['skipped_ticks']} periods skipped")
+        print("    ended by: " + "; ".join(r["events"]) if r["events"] else "    ran to the end, no safety event")
+
+
+def realtime_sim_runs(seconds: float) -> dict:
+    """A3 with normal scheduling, then with SCHED_FIFO where this user may."""
+    from coexos_id.control import realtime
+    out = {"normal scheduling": time_realtime_sim(seconds)}
+    try:
+        realtime.check_fifo_priority(10)
+    except PermissionError as e:
+        out["--rt-priority 10"] = {"skipped": str(e)}
+    else:
+        out["--rt-priority 10"] = time_realtime_sim(seconds, rt_priority=10)
+    return out
+
+
 # ---------------------------------------------------------------------------- B
 
 def quality_run(mode: str, feedforward: bool, released: bool, participant: str | None = None,
@@ -163,7 +236,7 @@ def quality_run(mode: str, feedforward: bool, released: bool, participant: str |
         res = run_session(SessionConfig(params_path=params_path, mode=mode, profile_path=prof, sim=True, realtime=False,
                                         spec=spec, participant=participant, feedforward=feedforward,
                                         duration_s=duration if mode == "transparent" else None,
-                                        out_dir=Path(tmp) / "s", write_trial=False))
+                                        out_dir=Path(tmp) / "s", write_trial=False, plant_metrics=True))
         wall = time.time() - t
     h = res.device.arrays()
     t0 = res.device.task_started_at if mode == "transparent" else res.device.enabled_at
@@ -196,16 +269,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--timing", action="store_true")
     ap.add_argument("--quality", action="store_true")
+    ap.add_argument("--realtime-sim", action="store_true", help="part A3 only")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     ap.add_argument("--no-variants", action="store_true",
                     help="part B without the adapting participant and the softer P1/P2 springs (8 runs, not 12)")
     args = ap.parse_args(argv)
-    both = not (args.timing or args.quality)
+    both = not (args.timing or args.quality or args.realtime_sim)
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=True)
     out = {"machine": f"{_cpu()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-           "load_average_start": os.getloadavg()}
+           "load_average_start": os.getloadavg(), "uptime_start": _uptime()}
     print(f"machine: {out['machine']}; load average at start {out['load_average_start'][0]:.2f} "
           f"(other engineers share the CPU)")
     if args.timing or both:
@@ -225,6 +299,10 @@ def main(argv=None) -> int:
                   f"RPDOs out p50/p99 {r['cycle_end']['p50_us']:.0f}/{r['cycle_end']['p99_us']:.0f} us after the "
                   f"cycle's SYNC was due; {r['stale_cycles']} cycles without fresh feedback; "
                   f"{r['skipped_ticks']} periods skipped" + (f"; faults {r['faults']}" if r["faults"] else ""))
+    if args.timing or args.realtime_sim or both:
+        print(f"\nA3. control --sim in real time at 500 Hz, {args.seconds:g} s of run phase")
+        out["A3"] = realtime_sim_runs(args.seconds)
+        _print_a3(out["A3"])
     if args.quality or both:
         print("\nB. compensation quality, Experiment IV (lock-step simulation)")
         # (label, mode, participant, P1/P2 scale, released, compensated); each group's first row is its baseline
@@ -261,6 +339,7 @@ def main(argv=None) -> int:
                       f"{_pct(r['radial_sum_n'], base['radial_sum_n']):7.1f}%{_pct(r['axial_sum_n'], base['axial_sum_n']):7.1f}%"
                       f"{_pct(r['effective_r2_nm'], base['effective_r2_nm']):8.1f}%")
     out["load_average_end"] = os.getloadavg()
+    out["uptime_end"] = _uptime()
     print(f"\nload average at the end {out['load_average_end'][0]:.2f}")
     if args.json:
         args.json.write_text(json.dumps(out, indent=2, default=str))

@@ -174,7 +174,7 @@ def make_trials(model: mujoco.MjModel, participants: int, horizon_s: float, spee
     if participants < 1:
         raise ValueError(f"--participants must be >= 1, got {participants}")
     dt = model.opt.timestep
-    n_steps = int(round(horizon_s / dt)) + 1
+    n_steps = round(horizon_s / dt) + 1
     if n_steps < 10:
         raise ValueError(f"--horizon-s {horizon_s} is shorter than 10 time steps of {dt} s")
     act_q = np.array([model.jnt_qposadr[model.joint(j).id] for j in names.ACTIVE_JOINTS])

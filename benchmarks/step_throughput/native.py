@@ -13,7 +13,9 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -42,7 +44,9 @@ def main(argv=None) -> None:
     from coexos_id.experiments import protocol
     from coexos_id.model import build as model_lib
     from coexos_id.model import params as params_lib
-    from coexos_id.physics import forces, reference
+    from coexos_id.physics import forces
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+    import c_reference as reference    # the Python-driven C step: the tests' oracle
     from coexos_id.physics.native import engine as native
     from coexos_id.physics.sim import Simulator
 

@@ -4,7 +4,7 @@ Peers, all on the same machine in the same run:
   * C MuJoCo, bare MJCF: ``mujoco.rollout`` on all cores with zero applied force.
     An upper bound for C: it runs none of our physics (springs, smooth friction,
     tissue hysteresis, girdle), which ``mujoco.rollout`` cannot express.
-  * C MuJoCo with our physics: ``coexos_id.physics.reference`` (mj_step1/mj_step2 with the
+  * C MuJoCo with our physics: ``tests/c_reference.py`` (mj_step1/mj_step2 with the
     jitted force function called from Python each step) -- what the parity test runs.
   * MJX: ``Simulator.rollout`` jitted (batch 1) and vmapped (batch B), float32.
 
@@ -16,7 +16,9 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -39,7 +41,8 @@ def main() -> None:
     from coexos_id.experiments import protocol
     from coexos_id.model import params
     from coexos_id.physics import forces as physics
-    from coexos_id.physics import reference
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+    import c_reference as reference    # the Python-driven C step: the tests' oracle
     from coexos_id.physics.sim import Simulator
 
     sim = Simulator(substeps=10)

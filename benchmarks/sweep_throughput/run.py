@@ -2,18 +2,19 @@
 
 What runs, all on the same machine in the same run:
 
-* **MJX sweep program** -- exactly what ``coexos-id sweep`` compiles: parameters set by
+* **MJX sweep program** -- exactly what ``coexos-id sweep`` compiles with ``run.backend = "mjx"``: parameters set by
   ``params.with_values`` inside ``vmap``, the rollout with all of our physics (springs,
   smooth friction, tissue hysteresis, girdle, end stops), the metrics, ``shard_map`` over
   a 1-D mesh of ``jax.devices()``.  One batch = one compiled call (no file I/O).
 * **C MuJoCo, bare MJCF** -- ``mujoco.rollout`` on all CPU cores from the same initial
   state, zero control.  It runs *none* of our explicit physics (``mujoco.rollout`` cannot
   call Python forces), so it is an upper bound for C, not a like-for-like peer.
-* **Native engine** -- ``mujoco.rollout`` on all CPU cores of the scene with the C plugin
-  (``coexos_id/physics/native/``): the full coexos physics, one model per sample with the
-  sweep design's parameters written in (``write_native_params``, no recompilation; the time
-  to write them is printed apart), Experiment III's reference as the controls.  The
-  like-for-like C peer of the MJX program (``--skip-native`` to leave it out).
+* **Native sweep** -- the project's own native sweep path (``run.backend = "native"``,
+  ``coexos_id/sweep/native.py``): per chunk of the sweep's own size, each sample's parameters
+  written into a pooled native model (no recompilation; the time to write them is printed apart),
+  ``mujoco.rollout`` of the C plugin's full coexos physics on all cores with Experiment III's
+  reference as the controls, the trajectories sampled and the metrics computed: the like-for-like
+  C peer of the MJX program (``--skip-native`` to leave it out).
 
 Also printed: memory per batch size (the compiled program's own figure per device, from
 ``memory_analysis``, and the process peak: ``memory_stats()["peak_bytes_in_use"]`` on a
@@ -69,8 +70,9 @@ seconds = {seconds}
 window_phases = "all"
 
 [run]
+backend = "{backend}"
 x64 = {x64}
-chunk_size = {n}
+chunk_size = {chunk}
 memory_fraction = 0.9
 """
 
@@ -81,8 +83,8 @@ def print_batches(rows, c_rate, steps_per_sample) -> None:
     print(f"{'runner':48s} {'batch':>6s} {'steps/s':>13s} {'vs C':>7s} {'compile s':>9s} "
           f"{'program MiB/dev':>15s} {'estimate MiB/dev':>16s} {'peak MiB':>9s}")
     for r in rows:
-        ratio = (r["steps_s"] / c_rate[r["batch"]] if r["batch"] in c_rate and not r["runner"].startswith("C ")
-                 else None)
+        ratio = r.get("vs_c") or (r["steps_s"] / c_rate[r["batch"]]
+                                  if r["batch"] in c_rate and not r["runner"].startswith("C ") else None)
         extra = (f"{r['compile_s']:9.1f} {r['program_mib']:15.1f} {r['estimate_mib']:16.1f} {r['peak_mib']:9.0f}"
                  if "compile_s" in r else "")
         ratio_s = f"{ratio:7.2f}" if ratio else ""
@@ -102,55 +104,69 @@ def best_of(fn, repeats: int) -> float:
     return best
 
 
-def native_rows(args, sim, n_steps: int, config, c_rate: dict) -> list[dict]:
-    """The native engine (C plugin, full physics) on ``--c-threads`` threads, one model per sample."""
-    import mujoco
+def best_of_pair(fa, fb, repeats: int) -> tuple[float, float]:
+    """Best wall times of ``fa()`` and ``fb()`` called alternately (one untimed warm-up each) [s]."""
+    fa(), fb()
+    best_a = best_b = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fa()
+        best_a = min(best_a, time.perf_counter() - t)
+        t = time.perf_counter()
+        fb()
+        best_b = min(best_b, time.perf_counter() - t)
+    return best_a, best_b
+
+
+def native_rows(args, n_steps: int, config, c_runs: dict) -> list[dict]:
+    """The project's native sweep path (``run.backend = "native"``, :mod:`coexos_id.sweep.native`): per chunk,
+    the parameters written into pooled native models, ``mujoco.rollout`` of the lanes on all threads, the
+    trajectories sampled and the metrics computed in NumPy -- what ``coexos-id sweep`` runs, without the files.
+
+    Each native call alternates with the bare C run of the same batch (``c_runs[b]``), and ``vs C`` is
+    the ratio of the two best times: on a shared machine both then see the same load."""
     import numpy as np
-    from mujoco import rollout as c_rollout
 
-    from coexos_id.experiments import protocol
     from coexos_id.model import params
-    from coexos_id.physics.forces import default_sim_config
+    from coexos_id.physics import backend
     from coexos_id.physics.native import engine
-    from coexos_id.sweep import design
+    from coexos_id.sweep import design, native, plan
 
-    spec = protocol.experiment("III")
-    q, qd, _ = protocol.reference(spec, sim.dt)
-    q, qd = np.resize(q, (n_steps, 5)), np.resize(qd, (n_steps, 5))
-    u = engine.controls(q, qd)
-    base, cfg, cond = params.default_params(), default_sim_config(), spec.condition()
-    template = engine.native_model_for(sim)
-    z0 = engine.initial_state(template, np.asarray(sim.initial_qpos(q[0])))
-    datas = [mujoco.MjData(template) for _ in range(args.c_threads)]
     rows = []
     for b in sorted(args.batches):
-        sub = min(b, 1024)                  # bounded model lists and output arrays, as for the bare C rows
-        values = design.design(config(b))
-        names = config(b).names
+        cfg = config(b, backend="native", chunk=args.native_chunk)
+        inputs = plan.build_inputs(cfg)
+        assert inputs.steps_per_sample == n_steps, (inputs.steps_per_sample, n_steps)
+        pl = plan.plan_chunks(inputs, b, devices=())          # native: the host's threads, no JAX devices
+        ex = native.make_native_executor(inputs, pl)
+        values = design.design(cfg)
+        chunks = [values[pl.chunk_rows(k).start:pl.chunk_rows(k).stop] for k in range(pl.n_chunks)]
+
+        def run_sweep_chunks():
+            pending = None
+            for v in chunks:                     # as sweep.run._run_chunks: dispatch the next, then fetch
+                result = ex.dispatch(v)
+                if pending is not None:
+                    ex.fetch(pending)
+                pending = result
+            ex.fetch(pending)
+        best, best_c = best_of_pair(run_sweep_chunks, c_runs[b], args.repeats)
+        rate, c_rate = b * n_steps / best, b * n_steps / best_c
+        # the parameter writing alone, per sample (NumPy since write_native_params stopped using JAX)
+        sim, m = inputs.sim, backend.pool_for(inputs.sim).take(1)[0]
+        k = min(b, 256)
         t = time.perf_counter()
-        models = [engine.write_native_params(_copy(template),
-                                             params.with_values(base, names, values[i]), cond, cfg, sim.sex)
-                  for i in range(sub)]
-        write_s = (time.perf_counter() - t) / sub
-        init, ctrl = np.repeat(z0[None], sub, 0), np.repeat(u[None], sub, 0)
-
-        def run_native():
-            for start in range(0, b, sub):
-                k = min(sub, b - start)
-                c_rollout.rollout(models[:k], datas, init[:k], ctrl[:k])
-        best = best_of(run_native, args.repeats)
-        rate = b * n_steps / best
-        rows.append(dict(runner=f"native engine, full physics, {args.c_threads} threads", batch=b, steps_s=rate,
-                         write_params_ms=1e3 * write_s))
-        ratio = f" ({rate / c_rate[b]:.2f} of bare C)" if b in c_rate else ""
-        print(f"  native batch {b}: {rate:,.0f} steps/s{ratio}; parameters written in {1e3 * write_s:.2f} ms "
-              f"per sample", flush=True)
+        for v in values[:k]:
+            engine.write_native_params(m, params.with_values(inputs.base, cfg.names, v, xp=np),
+                                       ex.conds[0], inputs.sim_config, sim.sex)
+        write_ms = 1e3 * (time.perf_counter() - t) / k
+        rows.append(dict(runner=f"native sweep (full physics, metrics), {ex.threads} threads", batch=b,
+                         steps_s=rate, vs_c=rate / c_rate, c_interleaved_steps_s=c_rate, chunk=pl.chunk_size,
+                         write_params_ms=write_ms))
+        print(f"  native batch {b}: {rate:,.0f} steps/s ({rate / c_rate:.2f} of bare C at {c_rate:,.0f} steps/s, "
+              f"interleaved); chunks of {pl.chunk_size} samples, {ex.threads} threads; parameters written in "
+              f"{write_ms:.3f} ms per sample", flush=True)
     return rows
-
-
-def _copy(m):
-    import copy
-    return copy.deepcopy(m)
 
 
 def main() -> None:
@@ -162,7 +178,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timed calls per batch (the best is reported)")
     ap.add_argument("--skip-c", action="store_true", help="skip the mujoco.rollout peer")
     ap.add_argument("--skip-mjx", action="store_true", help="skip the MJX batches (run only the C peer)")
-    ap.add_argument("--skip-native", action="store_true", help="skip the native engine (C plugin) rows")
+    ap.add_argument("--skip-native", action="store_true", help="skip the native sweep (C plugin) rows")
+    ap.add_argument("--native-chunk", default='"auto"', metavar="N",
+                    help='samples per native chunk (default "auto": the sweep\'s own, 16 per thread)')
     ap.add_argument("--c-threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--devices", type=int, nargs="*", default=None,
                     help="device counts for the scaling table (default 1, 2, 4, ... up to all; none: skip)")
@@ -193,8 +211,9 @@ def main() -> None:
           f"Python {platform.python_version()}; JAX {jax.__version__} on {len(devices)} x {dev.platform} "
           f"({dev.device_kind}); mujoco {mujoco.__version__}; {'float64' if args.x64 else 'float32'}")
 
-    def config(n: int):
-        text = CONFIG.format(n=n, seconds=args.seconds, substeps=args.substeps, x64=str(args.x64).lower())
+    def config(n: int, backend: str = "mjx", chunk=None):
+        text = CONFIG.format(n=n, seconds=args.seconds, substeps=args.substeps, x64=str(args.x64).lower(),
+                             backend=backend, chunk=n if chunk is None else chunk)
         return sweep_config.parse_config(text, "benchmark")
 
     def peak_bytes() -> tuple[int, str]:
@@ -269,21 +288,22 @@ def main() -> None:
         state0 = np.zeros(mujoco.mj_stateSize(m, spec))
         mujoco.mj_getState(m, d, state0, spec)
         datas = [mujoco.MjData(m) for _ in range(args.c_threads)]
+        c_runs = {}
         for b in sorted(args.batches):
             sub = min(b, 1024)           # bounded output arrays; throughput is flat beyond a few per thread
             init = np.tile(state0, (sub, 1))
-            def run_c():
+            def run_c(b=b, sub=sub, init=init):
                 for start in range(0, b, sub):
                     k = min(sub, b - start)
                     c_rollout.rollout(m, datas, init[:k], nstep=n_steps)
+            c_runs[b] = run_c
             best = best_of(run_c, args.repeats)
             rows.append(dict(runner=f"C mujoco.rollout, bare MJCF, {args.c_threads} threads", batch=b,
                              steps_s=b * n_steps / best))
             print(f"  C batch {b}: {rows[-1]['steps_s']:,.0f} steps/s", flush=True)
 
     if not (args.skip_c or args.skip_native):
-        rows += native_rows(args, sim, n_steps, config, c_rate={r["batch"]: r["steps_s"] for r in rows
-                                                                  if r["runner"].startswith("C ")})
+        rows += native_rows(args, n_steps, config, c_runs)
 
     c_rate = {r["batch"]: r["steps_s"] for r in rows if r["runner"].startswith("C ")}
     if rows:

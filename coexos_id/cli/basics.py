@@ -25,6 +25,14 @@ def _range(text: str) -> np.ndarray:
     return start + step * np.arange(n)
 
 
+def add_backend_argument(p: argparse.ArgumentParser) -> None:
+    """``--backend {auto,native,mjx}``: the simulation engine (``coexos_id.physics.backend``)."""
+    from coexos_id.sweep.schema import BACKENDS      # physics.backend's, spelled where no engine is imported
+    p.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="simulation engine: native (C plugin, all cores, no compile), mjx (JAX), "
+                        "auto (default: native when JAX computes on the CPU)")
+
+
 def register(sub) -> None:
     from coexos_id.model import kinematics as k
 
@@ -49,7 +57,8 @@ def register(sub) -> None:
 
     p = sub.add_parser("simulate", help="simulate one trial of the paper's protocol and write it")
     add_trial_arguments(p)
-    p.add_argument("--x64", action="store_true", help="simulate in float64")
+    p.add_argument("--x64", action="store_true", help="simulate in float64 (MJX; the native engine always is)")
+    add_backend_argument(p)
     p.add_argument("--out", type=Path, required=True, metavar="TRIAL.parquet")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(run=run_simulate)
@@ -99,7 +108,7 @@ def run_simulate(args) -> int:
     spec, p = trial_from_args(args)
     print(f"simulating Experiment {spec.experiment}: plane {spec.plane_deg:g} deg, elbow {spec.elbow_deg:g} deg, "
           f"locked {list(spec.locked) or 'none'}, strapped {list(spec.strapped)} ...", file=sys.stderr)
-    sim, traj, phase = experiments.simulate(spec, p, side=args.side)
+    sim, traj, phase = experiments.simulate(spec, p, side=args.side, backend=args.backend)
     cols = experiments.trial_columns(sim, traj)
     meta = experiments.trial_meta(spec, sim, source="coexos-id simulate",
                                   params_file=str(args.params) if args.params else "defaults")

@@ -37,6 +37,13 @@ def _spec(args):
         raise UserError(str(e)) from None
 
 
+def _rt_priority_arg(p) -> None:
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="real-time scheduling (SCHED_FIFO, priority 1-99) for the control loop, its bus threads "
+                        "and the simulated device, so other processes cannot delay a cycle; needs root or "
+                        "CAP_SYS_NICE (default: normal scheduling)")
+
+
 def _sim_args(g) -> None:
     from coexos_id.control.profile import PARTICIPANTS
     g.add_argument("--participant", choices=PARTICIPANTS, default=None,
@@ -99,18 +106,19 @@ def register(sub) -> None:
                    help="disable the model feed-forward (uncompensated baseline: PD only / zero torque)")
     p.add_argument("--out", type=Path, default=Path("out/control"), metavar="DIR")
     p.add_argument("--overwrite", action="store_true")
+    _rt_priority_arg(p)
     _spec_args(p)
     g = p.add_argument_group("simulation")
     g.add_argument("--sim", action="store_true", help="run against the simulated device instead of the bus")
     g.add_argument("--lockstep", action="store_true",
                    help="simulate in this process as fast as the CPU allows, each cycle waiting for the plant "
-                        "(deterministic; default: the plant runs in real time in its own process)")
+                        "(deterministic; default: the simulated device runs in real time in its own process)")
     g.add_argument("--plant-params", type=Path, default=None, metavar="FILE.json",
                    help="the simulated device's true parameters (default: --params): model error on purpose")
     _sim_args(g)
     p.set_defaults(run=run_control)
 
-    p = sub.add_parser("sim-device", help="the simulated device: 5 CiA 402 drives + C-MuJoCo plant, real time, "
+    p = sub.add_parser("sim-device", help="the simulated device: 5 CiA 402 drives + native-engine plant, real time, "
                                           "served to other processes on 127.0.0.1 (socketcand protocol)")
     p.add_argument("--params", type=Path, default=None, metavar="FILE.json", help="the plant's parameters")
     p.add_argument("--profile", type=Path, default=DEFAULT_PROFILE, metavar="FILE.toml")
@@ -123,6 +131,7 @@ def register(sub) -> None:
     p.add_argument("--sex", choices=("male", "female"), default="male", help=argparse.SUPPRESS)
     p.add_argument("--plant", choices=("mujoco", "light"), default="mujoco",
                    help="light: a cheap stand-in plant without physics, for timing the controller alone")
+    _rt_priority_arg(p)
     _spec_args(p)
     _sim_args(p)
     p.set_defaults(run=run_sim_device)
@@ -155,6 +164,8 @@ def run_control(args) -> int:
     spec = _spec(args)
     if args.mode in ("transparent", "resistance") and args.duration is None:
         raise UserError(f"--mode {args.mode} follows the participant, not a reference: give --duration S")
+    if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
+        raise UserError(f"--rt-priority must be 1-99, got {args.rt_priority}")
     if not args.sim and (args.lockstep or args.plant_params or args.fault or args.participant):
         raise UserError("--lockstep, --plant-params, --fault and --participant need --sim")
     participant = args.participant or ("relaxed" if args.mode == "passive" else "active")
@@ -164,7 +175,7 @@ def run_control(args) -> int:
                         participant=participant, effort=args.effort, faults=_faults(args.fault),
                         plant_params_path=args.plant_params, out_dir=args.out, overwrite=args.overwrite,
                         side=args.side, realtime=not args.lockstep, seed=args.seed,
-                        feedforward=not args.no_feedforward)
+                        feedforward=not args.no_feedforward, rt_priority=args.rt_priority)
     what = "simulated device" + (" (lock-step)" if args.lockstep else "") if args.sim else f"{args.interface}:{args.channel}"
     print(f"control: mode {args.mode} on the {what}; Experiment {spec.experiment} "
           f"({'released' if not spec.locked else 'locked ' + ','.join(spec.locked)}); Ctrl-C stops cleanly",
@@ -175,7 +186,7 @@ def run_control(args) -> int:
         signal.signal(signal.SIGTERM, lambda *_: loop.request_stop())
     try:
         res = run_session(cfg, on_ready=on_ready)
-    except (MasterError, ProfileError) as e:
+    except (MasterError, ProfileError, PermissionError) as e:
         raise UserError(str(e)) from None
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -194,8 +205,9 @@ def run_control(args) -> int:
         print(f"warning: {s['bus_log_dropped']} frames could not be written to bus.blf: {s['bus_log_errors'][:2]}")
     if args.sim and not args.lockstep and any(k in " ".join(s["safety_events"][:3]) for k in
                                               ("stale feedback", "heartbeat lost", "overrun")):
-        print("hint: the simulated device fell behind real time (its plant steps C MuJoCo with the physics' "
-              "force function; the CPU is too busy); --lockstep runs the same simulation deterministically")
+        print("hint: the controller or the simulated device fell behind real time (other processes busy on "
+              "the CPU?); --rt-priority N schedules both first, --lockstep runs the same simulation "
+              "deterministically")
     tr = s.get("trial", {})
     print(f"wrote {res.out_dir}/bus.blf, control_log.parquet, summary.json"
           + (f", trial.parquet ({tr['samples']} samples)" if "samples" in tr else f" (no trial: {tr.get('error', 'not enabled')})"))
@@ -207,7 +219,7 @@ def run_sim_device(args) -> int:
     jaxsetup.configure(x64=True)
     from coexos_id.cli.errors import UserError
     from coexos_id.control.profile import ProfileError, load_profile
-    from coexos_id.control.session import serve_sim_device
+    from coexos_id.control.sim.service import serve_sim_device
     from coexos_id.model import paramfile
     from coexos_id.model import params as params_lib
     if args.port != 0 and not 1024 <= args.port <= 65535:
@@ -227,7 +239,9 @@ def run_sim_device(args) -> int:
         dev = serve_sim_device(profile, p, spec, port=args.port, channel=args.channel, participant=participant,
                                effort=args.effort, faults=_faults(args.fault), side=args.side, sex=args.sex,
                                seed=args.seed, duration_s=args.duration, stop_on_stdin_eof=not sys.stdin.isatty(),
-                               plant=args.plant)
+                               plant=args.plant, rt_priority=args.rt_priority)
+    except (PermissionError, ValueError) as e:
+        raise UserError(str(e)) from None
     except OSError as e:
         raise UserError(f"cannot serve on 127.0.0.1:{args.port}: {e}") from None
     print(f"sim-device: handled {dev.sync_count} SYNC frames", file=sys.stderr)

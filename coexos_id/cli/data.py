@@ -7,6 +7,7 @@ from pathlib import Path
 
 
 def register(sub) -> None:
+    from coexos_id.cli.basics import add_backend_argument
     from coexos_id.data import cohort
     from coexos_id.experiments import protocol
     from coexos_id.model import names
@@ -58,8 +59,10 @@ def register(sub) -> None:
     p.add_argument("--ideal-sensors", action="store_true", help="no noise, bias, quantisation or delays")
     p.add_argument("--exact-measurements", action="store_true",
                    help="the manifest's anthropometrics equal the truth (no measurement error)")
+    add_backend_argument(p)
     p.add_argument("--batch", choices=("auto", "loop", "vmap"), default="auto",
-                   help="vmap participants on an accelerator, loop on a CPU (auto)")
+                   help="MJX only: vmap participants on an accelerator, loop on a CPU (auto); the native "
+                        "engine runs every participant x trial as a lane of one call")
     p.add_argument("--name", default="synthetic cohort")
     p.add_argument("--overwrite", action="store_true", help="replace DIR/dataset and DIR/truth.json")
     p.set_defaults(run=run_simulate_cohort)
@@ -154,7 +157,7 @@ def run_simulate_cohort(args) -> int:
         raise UserError(str(e)) from None
     try:
         res = cohort.simulate_cohort(cfg, args.out, overwrite=args.overwrite, batch=args.batch,
-                                     progress=cohort.stderr_progress)
+                                     backend=args.backend, progress=cohort.stderr_progress)
     except FloatingPointError as e:
         raise UserError(str(e)) from None
     print(f"wrote {res.dataset} ({cfg.participants} participant(s), {res.n_trials} trial(s)) and {res.truth} "

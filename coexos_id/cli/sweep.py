@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def register(sub) -> None:
-    p = sub.add_parser("sweep", help="batch-simulate a parameter sweep (TOML) on every local device",
+    p = sub.add_parser("sweep", help="batch-simulate a parameter sweep (TOML) on every core or local device",
                        description="Run the sweep described by CONFIG (see fit/sweeps/*.toml) into DIR: "
                                    "DIR/results.parquet, one row per sample (parameters and metrics).")
     p.add_argument("config", type=Path, metavar="CONFIG.toml")
@@ -17,8 +17,9 @@ def register(sub) -> None:
     g.add_argument("--resume", action="store_true",
                    help="continue the sweep in DIR, skipping finished chunks (starts one if DIR has none)")
     p.add_argument("--chunk-size", type=int, default=None, metavar="N",
-                   help="samples per compiled call, all devices together (default: run.chunk_size)")
-    p.add_argument("--devices", type=int, default=None, metavar="N", help="use the first N devices (default all)")
+                   help="samples per call, all devices or threads together (default: run.chunk_size)")
+    p.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="run.backend = mjx: use the first N devices (default all)")
     p.add_argument("--check", action="store_true",
                    help="check the configuration and print the plan (chunks, memory); compute nothing")
     p.add_argument("--distributed", action="store_true",
@@ -63,25 +64,33 @@ def run_sweep_cmd(args) -> int:
     from coexos_id.sweep import run as sweep
     try:
         cfg = config.load_config(args.config)
+        inputs = plan.build_inputs(cfg)
+        native = inputs.backend == "native"
         devices = jax.devices()
         if args.devices is not None:
+            if native:
+                raise UserError(f"--devices: {cfg.source} runs on the native engine (CPU threads, [run] backend = "
+                                f"{cfg.run.backend!r}); set backend = \"mjx\" to run on JAX devices")
             if not 1 <= args.devices <= len(devices):
                 raise UserError(f"--devices {args.devices}: {len(devices)} device(s) available")
             devices = devices[: args.devices]
+        n = design.n_total(cfg)
         if args.check:
-            inputs = plan.build_inputs(cfg)
-            n = design.n_total(cfg)
             pl = plan.plan_chunks(inputs, n, devices, args.chunk_size,
                                   key="--chunk-size" if args.chunk_size is not None else "run.chunk_size")
+            where = (f"the native engine ({_threads()} thread(s))" if native
+                     else f"{pl.n_devices} device(s) ({pl.per_device} per device)")
             print(f"{cfg.source}: ok. {n} samples x {len(cfg.experiments)} experiment(s), "
                   f"{inputs.steps_per_sample} simulation steps per sample")
-            print(f"plan: {pl.n_chunks} chunk(s) of {pl.chunk_size} samples on {pl.n_devices} device(s) "
-                  f"({pl.per_device} per device); about {pl.bytes_per_sample / 2**20:.3g} MiB per sample, "
-                  f"{pl.usable_bytes_per_device / 2**30:.3g} GiB usable per device ({pl.memory_source})")
+            print(f"plan: {pl.n_chunks} chunk(s) of {pl.chunk_size} samples on {where}; about "
+                  f"{pl.bytes_per_sample / 2**20:.3g} MiB per sample, {pl.usable_bytes_per_device / 2**30:.3g} GiB "
+                  f"usable per {'host' if native else 'device'} ({pl.memory_source})")
             return 0
         mode = "resume" if args.resume else "overwrite" if args.overwrite else "new"
-        print(f"sweep {cfg.name!r}: {design.n_total(cfg)} samples, {len(cfg.experiments)} experiment(s), "
-              f"{len(devices)} device(s) ({devices[0].platform}); compiling ...", file=sys.stderr, flush=True)
+        where = (f"native engine, {_threads()} thread(s)" if native
+                 else f"{len(devices)} device(s) ({devices[0].platform}); compiling")
+        print(f"sweep {cfg.name!r}: {n} samples, {len(cfg.experiments)} experiment(s), {where} ...",
+              file=sys.stderr, flush=True)
         res = sweep.run_sweep(cfg, args.out, mode=mode, devices=devices, chunk_size=args.chunk_size)
     except config.SweepConfigError as e:
         raise UserError(str(e)) from None
@@ -91,6 +100,11 @@ def run_sweep_cmd(args) -> int:
         print(f"wrote {res.table} ({n} samples); computed {len(res.computed_chunks)} chunk(s), "
               f"skipped {len(res.skipped_chunks)} finished{rate}")
     return 0
+
+
+def _threads() -> int:
+    from coexos_id.physics import backend
+    return backend.default_threads(1 << 30)
 
 
 def run_plot_cmd(args) -> int:

@@ -1,7 +1,8 @@
 """Control of the real joints over CANopen CiA 402, with a safety layer and a simulated device.
 
-Layers (each importable on its own and none imports JAX; building the C-MuJoCo plant
-(``sim.plant.Plant``) or an ``IdentifiedModel`` from a ``Params`` does, and ``session`` does for those)::
+Layers (each importable on its own and none imports JAX; building the native-engine plant
+(``sim.plant.Plant``: its parameters) or an ``IdentifiedModel`` from a ``Params`` does, and ``session``
+does for those; stepping the plant does not)::
 
     profile       device profile (TOML): bus, drives, safety limits, mode gains -- strictly checked
     cia402        object indices, PDO mapping, state machine helpers, unit conversions
@@ -14,7 +15,9 @@ Layers (each importable on its own and none imports JAX; building the C-MuJoCo p
     bus           CANopen master (canopen library on python-can)
     runlog        the control log's columns and rows, its writer thread, the session's result
     loop          the control loop (no JAX, no file I/O)
-    sim/          the simulated device: fault injection, plants, emulated drives, the device, socketcand hub
+    realtime      process settings of a real-time session (GIL switch interval, heap freeze, SCHED_FIFO)
+    sim/          the simulated device: fault injection, plants, participant, emulated drives, the device,
+                  its buses (virtual, socketcand hub and client), the device as a service (own process)
     canlog        CAN logs (BLF/ASC/candump) -> trial files
     session       one controlled session end to end (files before and after the loop)
 """

@@ -17,7 +17,6 @@ loop thread calls :meth:`Master.sync`, :meth:`Master.wait_feedback`, :meth:`Mast
 from __future__ import annotations
 
 import dataclasses
-import logging
 import threading
 import time
 
@@ -30,8 +29,6 @@ from coexos_id.control.buslog import BusLog, LoggingBus
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.safety import EStopInput, Fault, HeartbeatWatchdog
 from coexos_id.model import names
-
-log = logging.getLogger(__name__)
 
 CAN_ERR_BUSOFF = 0x40            # socketcan error class (linux/can/error.h)
 CAN_ERR_CRTL = 0x04
@@ -365,11 +362,14 @@ class Master:
                             fb.draw_wire_cycle)
 
     def command(self, controlwords, torque_permille) -> None:
-        """RPDO1 of every drive: controlword and target torque.  Raises ``can.CanError``."""
-        send = self.network.send_message
-        pack = cia402.RPDO1.pack
-        for node, cw, tq in zip(self.nodes, controlwords, torque_permille):
-            send(0x200 + node.id, pack(int(cw), int(tq)))
+        """RPDO1 of every drive: controlword and target torque, in one write where the bus can
+        (``LoggingBus.send_many``; canopen's send_message, for all five at once).  Raises ``can.CanError``."""
+        pack, net = cia402.RPDO1.pack, self.network
+        with net.send_lock:
+            net.bus.send_many([can.Message(arbitration_id=0x200 + node.id, data=pack(int(cw), int(tq)),
+                                           is_extended_id=False) for node, cw, tq in zip(self.nodes, controlwords,
+                                                                                         torque_permille)])
+        net.check()
 
     # -- shutdown ------------------------------------------------------------------------------
     def close(self) -> list[str]:

@@ -7,13 +7,15 @@ caller's thread: frames go through a queue to :class:`BusLog`'s writer thread.
 
 from __future__ import annotations
 
-import copy
 import queue
 import threading
 import time
 from pathlib import Path
 
 import can
+
+
+BATCH_S = 0.01
 
 
 class BusLog(can.Listener):
@@ -47,18 +49,27 @@ class BusLog(can.Listener):
         pass
 
     def _run(self) -> None:
+        """Write what is queued, then sleep ``BATCH_S``: ~100 wake-ups a second instead of one per
+        frame, each of which would take the GIL from the control loop."""
         while True:
-            msg = self._queue.get()
-            if msg is None:
-                break
-            try:
-                msg.channel = None       # one bus: BLF channel 1 (a virtual bus's name is no channel number)
-                self._writer.on_message_received(msg)
-                self.count += 1
-            except Exception as e:
-                self.dropped += 1
-                if len(self.errors) < 20:
-                    self.errors.append(repr(e))
+            batch = [self._queue.get()]
+            while True:
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            for msg in batch:
+                if msg is None:
+                    return
+                try:
+                    msg.channel = None       # one bus: BLF channel 1 (a virtual bus's name is no channel number)
+                    self._writer.on_message_received(msg)
+                    self.count += 1
+                except Exception as e:
+                    self.dropped += 1
+                    if len(self.errors) < 20:
+                        self.errors.append(repr(e))
+            time.sleep(BATCH_S)
 
     def close(self) -> None:
         self._queue.put(None)
@@ -78,12 +89,26 @@ class LoggingBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.inner.send(msg, timeout)
+        self._log(msg)
+
+    def send_many(self, msgs: list[can.Message]) -> None:
+        """Send frames in order, in one write where the inner bus can (``send_many``)."""
+        many = getattr(self.inner, "send_many", None)
+        if many is not None:
+            many(msgs)
+        else:
+            for msg in msgs:
+                self.inner.send(msg)
+        for msg in msgs:
+            self._log(msg)
+
+    def _log(self, msg: can.Message) -> None:
         if self.on_sent is not None:
-            out = copy.copy(msg)
-            out.timestamp = time.time()
-            out.is_rx = False
-            out.channel = None
-            self.on_sent(out)
+            self.on_sent(can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id,
+                                     is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                                     is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytearray(msg.data),
+                                     is_fd=msg.is_fd, is_rx=False, bitrate_switch=msg.bitrate_switch,
+                                     error_state_indicator=msg.error_state_indicator))
 
     def _recv_internal(self, timeout):
         return self.inner.recv(timeout), True

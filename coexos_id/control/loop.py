@@ -11,6 +11,8 @@ Each cycle ``k`` (period ``T`` from the profile)::
     torque filter                 clamp, slew limit, zero when faulted (safety layer)
     RPDO                          controlword + target torque of every drive
     log row -> queue              written by the writer thread
+    model refresh                 the law's quasi-static model when due (modes.MODEL_UPDATE_HZ),
+                                  after the RPDOs: not between feedback and command
 
 The cyclic garbage collector is disabled while the loop runs (no collection pauses, no foreign
 GC callbacks in the loop thread).
@@ -117,6 +119,7 @@ class ControlLoop:
                     rule(st, c)
             self._actuate(st, c)
             self.writer.put(self._log_row(st, c))
+            self._after(st, c)
             st.k += 1
         rows = self.writer.close()
         run_cycles = int((rows[:, column_index("phase")] == Phase.RUN).sum()) if len(rows) else 0
@@ -157,10 +160,12 @@ class ControlLoop:
         tick, late = self._wait_for_tick(st)
         try:
             master.sync(k)
+            synced = True
         except can.CanError as e:
             safety.trip(Fault.SEND_ERROR, k, f"SYNC not sent: {e}")
+            synced = False                           # no SYNC, no TPDOs: nothing to wait for
         wait = (tick + self.wait - time.perf_counter()) if self.cfg.realtime else self.cfg.lockstep_wait_s
-        fresh = master.wait_feedback(wait)
+        fresh = master.wait_feedback(wait if synced else 0.0)
         t_fb = time.perf_counter()
         fb = master.snapshot()
         for fault, joint, detail in master.pending():
@@ -192,7 +197,7 @@ class ControlLoop:
         k, law = st.k, self.law
         st.cw = np.array([cia402.controlword_towards(s, cia402.SWITCHED_ON) for s in c.states])
         if all(s == cia402.SWITCHED_ON for s in c.states):
-            law.comp.terms(c.q, _ZEROS5)                # warms the equilibrium estimate, ~1 Newton step/cycle
+            c.warm = st.rest_k % law.model_every == 0   # warm the equilibrium estimate (after the RPDOs)
             st.rest_tau[st.rest_k % self.rest_cycles], st.rest_w[st.rest_k % self.rest_cycles] = c.tau_s, c.w
             st.rest_k += 1
             if st.rest_k >= 2 * self.rest_cycles:       # first half settles, second half is compared
@@ -207,7 +212,8 @@ class ControlLoop:
     def _rest_check(self, st: "LoopState", c: "Cycle") -> None:
         """The rest check's verdict: refuse the start (sensors vs model, start pose), or enable."""
         k, law = st.k, self.law
-        t = law.comp.terms(c.q, _ZEROS5)
+        # the model at rest: the last warm-up's (a cycle or two ago, the brakes holding the pose)
+        t = st.rest_terms if st.rest_terms is not None else law.comp.terms(c.q, _ZEROS5)
         model = t.gravity_nm + t.support_nm + t.misalignment_nm
         problems = rest_mismatch(self.profile, c.q, st.rest_w, st.rest_tau, model)
         pose = start_pose_problem(c.q, law.q_ref[0], self.cfg.start_tolerance_rad) if law.q_ref is not None else None
@@ -219,13 +225,14 @@ class ControlLoop:
             self.refused = pose
         else:
             st.phase, st.phase_k = Phase.ENABLE, k
-            law.start(c.q, blend_cycles=max(1, int(round(self.profile.safety.soft_start_s / self.T))))
+            law.start(c.q, blend_cycles=max(1, int(round(self.profile.safety.soft_start_s / self.T))), terms=t)
 
     def _enable(self, st: "LoopState", c: "Cycle") -> None:
         """SWITCHED ON -> OPERATION ENABLED under a PD hold of the pose."""
         k = st.k
         st.cw = np.array([cia402.controlword_towards(s, cia402.ENABLED) for s in c.states])
         c.tau = self.law(0, c.q, c.w, 0.0, c.d_m)
+        c.law_called = True
         if all(s == cia402.ENABLED for s in c.states):
             st.phase, st.task0, st.enabled_cycle = Phase.RUN, k, k
             self.safety.start_ramp(k)
@@ -239,6 +246,7 @@ class ControlLoop:
         c.gain = self.safety.gain(st.k)
         st.cw = np.full(5, cia402.CW_ENABLE_OPERATION)
         c.tau = self.law(kt, c.q, c.w, c.gain, c.d_m)
+        c.law_called = True
         if self.law.q_ref is not None:
             c.ref = self.law.reference(kt)[0]
         if kt >= st.n_run:
@@ -266,6 +274,7 @@ class ControlLoop:
                      and (self.estop is None or self.estop.check(c.now) is None))
             if self.safety.reset(clear):      # drives in FAULT get the fault-reset edge in REST
                 st.phase, st.phase_k, st.rest_k, st.reset_edge, st.grace_k = Phase.REST, k, 0, True, k
+                st.rest_terms = None
                 self.refused = None
         elif cfg.stop_on_fault and k - st.fault_k >= int(round(cfg.fault_hold_s / self.T)):
             st.phase = Phase.DONE
@@ -287,6 +296,14 @@ class ControlLoop:
         # deadlines matter once the brakes are off (the rest phase's first model solve is slow)
         safety.check_timing(k, self.cfg.realtime and st.phase in (Phase.ENABLE, Phase.RUN)
                             and c.t_end > c.tick + self.T)
+
+    def _after(self, st: "LoopState", c: "Cycle") -> None:
+        """Model work of the cycle once its RPDOs are out (off the path from feedback to command):
+        the rest phase's equilibrium warm-up (one Newton step per model refresh), the law's refresh."""
+        if c.warm:
+            st.rest_terms = self.law.comp.terms(c.q, _ZEROS5)
+        if c.law_called:
+            self.law.refresh(c.q, c.d_m)
 
     def _log_row(self, st: "LoopState", c: "Cycle") -> np.ndarray:
         k = st.k
@@ -324,6 +341,7 @@ class LoopState:
     stop_k: int | None = None
     reset_edge: bool = False             # send the fault-reset edge in this REST cycle
     grace_k: int = -10**9                # cycle of the last reset: status checks wait grace_cycles after it
+    rest_terms: object = None            # the rest phase's latest model warm-up (compensation.Terms)
 
 
 @dataclasses.dataclass
@@ -345,3 +363,5 @@ class Cycle:
     ref: np.ndarray = dataclasses.field(default_factory=lambda: np.full(5, np.nan))
     out: np.ndarray | None = None
     t_end: float = 0.0
+    warm: bool = False                   # the rest phase's model warm-up is due after the RPDOs
+    law_called: bool = False             # the law ran: its model refresh (if due) after the RPDOs

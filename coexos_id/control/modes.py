@@ -29,7 +29,9 @@ _REFERENCE_MODES = ("passive", "assist")
 # The quasi-static model (equilibrium estimate, arm support, misalignment) is refreshed at this rate;
 # in between, the exoskeleton's gravity and the friction are recomputed every cycle and the slowly
 # varying support and misalignment torques are held (the pose moves ~2 mrad between refreshes at the
-# task's speeds).  It keeps the per-cycle cost well under a 1 ms period.
+# task's speeds).  It keeps the per-cycle cost well under a 1 ms period.  The loop refreshes it
+# after a cycle's RPDOs are out (:meth:`ControlLaw.refresh`), off the path from feedback to command;
+# a law that nobody refreshes does it inline, at half that rate.
 MODEL_UPDATE_HZ = 250.0
 
 
@@ -59,16 +61,20 @@ class ControlLaw:
         self.blend_cycles = 1
         self.last_terms = None
         self.model_every = max(1, int(round(profile.bus.sync_hz / model_hz)))
-        self._calls = 0
+        self._age = 0                          # law calls since the last full model evaluation
+        self._w_ff = np.zeros(5)
 
     @property
     def length(self) -> int | None:
         """Cycles of the reference, if the mode has one."""
         return None if self.q_ref is None else len(self.q_ref)
 
-    def start(self, q_now, blend_cycles: int) -> None:
-        """Enable at pose ``q_now``: hold it, and blend the reference's start onto it."""
+    def start(self, q_now, blend_cycles: int, terms=None) -> None:
+        """Enable at pose ``q_now``: hold it, and blend the reference's start onto it.  ``terms``:
+        the model at ``q_now`` if already evaluated (the rest check's), so the first call need not."""
         self.q_hold = np.asarray(q_now, float).copy()
+        if terms is not None and self.feedforward:
+            self.last_terms, self._age = terms, 0
         if self.q_ref is not None:
             self.offset = self.q_hold - self.q_ref[0]
         self.blend_cycles = max(1, int(blend_cycles))
@@ -79,6 +85,14 @@ class ControlLaw:
         s = min(1.0, k / self.blend_cycles)
         fade = 1.0 - (10 * s**3 - 15 * s**4 + 6 * s**5)
         return self.q_ref[i] + fade * self.offset, (self.qd_ref[i] if k < len(self.q_ref) else np.zeros(5))
+
+    def refresh(self, q, d_m=None) -> None:
+        """The quasi-static model at this cycle's feedback ``q`` (and draw-wire lengths ``d_m``),
+        when due (every ``model_every`` calls): the next calls use it, with gravity and friction
+        recomputed at their own feedback.  The loop calls it after the cycle's RPDOs are out."""
+        if self.feedforward and self.last_terms is not None and self._age >= self.model_every:
+            self.last_terms = self.comp.terms(np.asarray(q, float), self._w_ff, measured_d_m=d_m)
+            self._age = 0
 
     def hold(self, q, w) -> np.ndarray:
         return self.kp * (self.q_hold - q) - self.kd * w
@@ -99,12 +113,13 @@ class ControlLaw:
             qr, qdr = self.reference(k)
         if self.feedforward:
             w_ff = qdr if self.mode == "passive" else w
-            if self.last_terms is None or self._calls % self.model_every == 0:
+            if self.last_terms is None or self._age >= 2 * self.model_every:   # nobody refreshes it
                 t = self.comp.terms(q, w_ff, measured_d_m=d_m)
+                self._age = 0
             else:
                 t = self.comp.fast_terms(self.last_terms, q, w_ff)
-            self._calls += 1
-            self.last_terms = t
+            self._age += 1
+            self.last_terms, self._w_ff = t, w_ff
             ff = (t.gravity_nm + m.arm_support * t.support_nm + m.friction_gain * t.friction_nm
                   + m.misalignment_gain * t.misalignment_nm)
         else:                                       # the uncompensated baseline: no model at all

@@ -12,15 +12,15 @@ Everything that reads or writes files happens here, before and after the loop.  
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
-import sys
 import time
 import uuid
 from pathlib import Path
 
 import numpy as np
 
-from coexos_id.control import canlog
+from coexos_id.control import canlog, realtime
 from coexos_id.control.bus import Master, MasterError
 from coexos_id.control.buslog import BusLog
 from coexos_id.control.loop import ControlLoop, LoopConfig
@@ -59,6 +59,9 @@ class SessionConfig:
     lockstep_wait_s: float = 0.5           # lock-step simulation: feedback wait per cycle
     plant: str = "mujoco"                  # simulation: "mujoco", or "light" (timing the controller alone)
     bus_log: bool = True                   # False only to time the loop without the BLF writer (no trial then)
+    rt_priority: int | None = None         # real time: SCHED_FIFO priority of the loop (and simulated device)
+    plant_metrics: bool = False            # lock-step simulation: the tissue's load on the drives per SYNC
+                                           # (device.arrays()["interaction"]; ~0.2 ms per SYNC)
 
 
 @dataclasses.dataclass
@@ -86,35 +89,6 @@ def prepare_out_dir(out: Path, overwrite: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def build_sim_device(profile: DeviceProfile, bus, p, spec, *, side="right", sex="male", participant="relaxed",
-                     effort=1.0, faults=(), seed=0, metrics=True, sync_time=False, plant="mujoco"):
-    """The simulated device (plant + drives) on ``bus`` for parameters ``p`` and task ``spec``.
-
-    ``plant="light"``: the cheap stand-in plant (timing the controller, no physics)."""
-    from coexos_id.control.sim.device import SimDevice
-    from coexos_id.control.sim.plant import LightPlant, Participant, Plant
-    if plant == "light":
-        return SimDevice(profile, bus, LightPlant(_start_pose(spec), seed=seed), faults=faults, seed=seed,
-                         sync_time=sync_time)
-    from coexos_id import jaxsetup
-    jaxsetup.configure(x64=True)
-    sim = _simulator(side, sex)
-    part = Participant(participant, sim, spec, effort=effort)
-    plant = Plant(sim, p, spec.condition(), spec, participant=part, seed=seed, metrics=metrics)
-    return SimDevice(profile, bus, plant, faults=faults, seed=seed, sync_time=sync_time)
-
-
-_SIMS: dict = {}
-
-
-def _simulator(side, sex):
-    from coexos_id.physics.sim import Simulator
-    key = (side, sex)
-    if key not in _SIMS:
-        _SIMS[key] = Simulator(side, sex, substeps=1)
-    return _SIMS[key]
-
-
 def make_law(profile: DeviceProfile, mode: str, p, spec, *, side="right", sex="male", feedforward=True):
     """Compensator + control law of ``mode`` for task ``spec`` at the profile's control rate."""
     from coexos_id.control.compensation import Compensator
@@ -128,32 +102,30 @@ def make_law(profile: DeviceProfile, mode: str, p, spec, *, side="right", sex="m
     return ControlLaw(profile, mode, comp, q_ref, qd_ref, feedforward=feedforward)
 
 
-# Python hands the GIL to a waiting thread only every ``switchinterval`` (5 ms by default): far too
-# long for a 1-2 ms cycle whose receive thread must run as soon as the TPDOs arrive.
-REALTIME_SWITCH_INTERVAL_S = 2e-4
-
-
 def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
     """Run one session; ``on_ready(loop)`` is called just before the loop starts (e.g. to hook stop)."""
     if cfg.realtime:
-        sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+        realtime.configure_threads()
+        if cfg.rt_priority:
+            realtime.check_fifo_priority(cfg.rt_priority)    # PermissionError: refused before anything starts
     from coexos_id.control.sim.faults import MASTER_SIDE, FaultyBus, SyncClock
+    from coexos_id.control.sim.service import start_pose
     from coexos_id.model import paramfile
     from coexos_id.model import params as params_lib
     spec = _spec(cfg)
     profile = _session_profile(cfg)
     p = paramfile.load(cfg.params_path) if cfg.params_path else params_lib.default_params()
     law = make_law(profile, cfg.mode, p, spec, side=cfg.side, sex=cfg.sex, feedforward=cfg.feedforward)
-    law.comp.terms(_start_pose(spec), np.zeros(5), n_iter=40)   # solve the model once before the loop
+    law.comp.terms(start_pose(spec), np.zeros(5), n_iter=40)   # solve the model once before the loop
     out = Path(cfg.out_dir)
     prepare_out_dir(out, cfg.overwrite)
-    bus_log = BusLog(out / "bus.blf") if cfg.bus_log else None
+    truth = paramfile.load(cfg.plant_params_path) if (cfg.sim and cfg.plant_params_path) else p
+    inner, device, child = _open_bus(cfg, profile, spec, truth)      # real time: SCHED_FIFO from here on
     try:
-        truth = paramfile.load(cfg.plant_params_path) if (cfg.sim and cfg.plant_params_path) else p
-        inner, device, child = _open_bus(cfg, profile, spec, truth)
+        bus_log = BusLog(out / "bus.blf") if cfg.bus_log else None
     except BaseException:
-        if bus_log is not None:
-            bus_log.close()
+        _close_device(device, child)
+        realtime.normal_priority()
         raise
     master_faults = [f for f in cfg.faults if f.kind in MASTER_SIDE]
     master_bus = (FaultyBus(inner, master_faults, SyncClock(profile.bus.period_s), count_sync=True)
@@ -165,6 +137,7 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
                                   stop_on_fault=cfg.stop_on_fault, lockstep_wait_s=cfg.lockstep_wait_s), estop=estop)
     close_problems: list[str] = []
     t_start = time.time()
+    realtime.freeze_heap()                       # no full collection (~80 ms, GIL held) during the session
     try:
         master.connect()
         master.configure()
@@ -174,12 +147,11 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
         result = loop.run()
     finally:
         close_problems = master.close()
-        if device is not None:
-            device.stop()
-        if child is not None:
-            stop_child(child)
+        _close_device(device, child)
         if bus_log is not None:
             bus_log.close()
+        gc.unfreeze()
+        realtime.normal_priority()
     summary = _summary(cfg, profile, spec, result, close_problems, t_start, bus_log)
     if cfg.write_trial and cfg.bus_log:
         summary["trial"] = _write_trial(cfg, profile, spec, result, law, out, summary)
@@ -199,31 +171,57 @@ def _session_profile(cfg: SessionConfig) -> DeviceProfile:
     return profile
 
 
+def _close_device(device, child) -> None:
+    from coexos_id.control.sim.service import stop_child
+    if device is not None:
+        device.stop()
+    if child is not None:
+        stop_child(child)
+
+
 def _open_bus(cfg: SessionConfig, profile: DeviceProfile, spec, truth):
     """The master's python-can bus -> ``(bus, simulated device in this process, device's process)``:
     the simulated device in this process (lock-step, or the light plant), in its own (real time), or
-    the real interface.  Raises :class:`MasterError` naming the bus when it cannot be opened."""
+    the real interface.  Raises :class:`MasterError` naming the bus when it cannot be opened.
+
+    With ``rt_priority`` (real time) this thread turns ``SCHED_FIFO`` here: before the in-process
+    device's threads start, after the device's own process is spawned (it sets its own once it is
+    built), so every thread the session starts afterwards -- bus log, loop log, the bus's
+    receive thread -- inherits it and none of them can hold the GIL while preempted."""
+    prioritize = (lambda: realtime.set_fifo_priority(cfg.rt_priority)) if cfg.realtime and cfg.rt_priority \
+        else (lambda: None)
     import can
+
+    from coexos_id.control.sim.hub import SocketcandClient
+    from coexos_id.control.sim.service import build_sim_device, spawn_sim_device, stop_child
+    from coexos_id.control.sim.vbus import QuickVirtualBus
     device = child = None
     try:
         if cfg.sim and (not cfg.realtime or cfg.plant == "light"):
             # lock-step (or the light plant, cheap enough to share the process): virtual bus in this process
             channel = f"coexos-sim-{uuid.uuid4().hex[:8]}"
-            device = build_sim_device(profile, can.Bus(interface="virtual", channel=channel), truth, spec,
+            prioritize()
+            device = build_sim_device(profile, QuickVirtualBus(channel), truth, spec,
                                       side=cfg.side, sex=cfg.sex, participant=cfg.participant, effort=cfg.effort,
-                                      faults=cfg.faults, seed=cfg.seed, sync_time=not cfg.realtime, plant=cfg.plant)
+                                      faults=cfg.faults, seed=cfg.seed, sync_time=not cfg.realtime, plant=cfg.plant,
+                                      metrics=cfg.plant_metrics)
             device.start()
-            return can.Bus(interface="virtual", channel=channel), device, None
+            return QuickVirtualBus(channel), device, None
         if cfg.sim:                                  # real time: device in its own process, loopback TCP
-            child, port, channel = spawn_sim_device(cfg, spec, profile)
-            return (can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel=channel, tcp_tune=True),
-                    None, child)
+            child, port, channel = spawn_sim_device(
+                profile, spec, params_path=cfg.plant_params_path or cfg.params_path, participant=cfg.participant,
+                effort=cfg.effort, faults=cfg.faults, side=cfg.side, sex=cfg.sex, seed=cfg.seed, plant=cfg.plant,
+                rt_priority=cfg.rt_priority)
+            prioritize()
+            return SocketcandClient("127.0.0.1", port, channel), None, child
+        prioritize()
         try:
             return (can.Bus(interface=cfg.interface, channel=cfg.channel, bitrate=profile.bus.bitrate,
                             **dict(cfg.bus_kwargs)), None, None)
         except (ValueError, TypeError) as e:       # bad arguments for that interface
             raise can.CanError(str(e)) from None
     except (can.CanError, OSError, ImportError) as e:
+        realtime.normal_priority()
         if child is not None:
             stop_child(child)
         where = "the simulated device's bus" if cfg.sim else f"CAN interface {cfg.interface!r} channel {cfg.channel!r}"
@@ -246,91 +244,6 @@ def _write_trial(cfg: SessionConfig, profile: DeviceProfile, spec, result: RunRe
             "samples", "sample_rate_hz", "duration_s", "time_offsets", "truncated_at_s")}}
     except canlog.CanLogError as e:
         return {"error": str(e)}
-
-
-def _start_pose(spec) -> np.ndarray:
-    from coexos_id.experiments import protocol
-    return protocol.reference(spec, 0.01)[0][0]
-
-
-def spawn_sim_device(cfg: SessionConfig, spec, profile: DeviceProfile, timeout_s: float = 180.0):
-    """Start ``coexos-id sim-device`` in a child process on a free loopback port; returns
-    ``(process, port, channel)`` once it listens."""
-    import subprocess
-    channel = "coexos-sim"
-    cmd = [sys.executable, "-m", "coexos_id.cli", "sim-device", "--port", "0", "--channel", channel,
-           "--profile", str(profile.path), "--sync-hz", repr(profile.bus.sync_hz),
-           "--spec-json", json.dumps(dataclasses.asdict(spec)), "--participant", cfg.participant,
-           "--effort", repr(cfg.effort), "--side", cfg.side, "--sex", cfg.sex, "--seed", str(cfg.seed),
-           "--plant", cfg.plant]
-    plant = cfg.plant_params_path or cfg.params_path
-    if plant:
-        cmd += ["--params", str(plant)]
-    for f in cfg.faults:
-        if f.kind not in ("bus_off",):
-            cmd += ["--fault", f.text]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
-    t_end = time.time() + timeout_s
-    while time.time() < t_end:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        if line.startswith("listening "):
-            port = int(line.split()[1].rsplit(":", 1)[1])
-            return proc, port, channel
-    stop_child(proc)
-    raise MasterError(f"the simulated device did not start (exit code {proc.poll()}); run `coexos-id sim-device` "
-                      f"alone to see why")
-
-
-def stop_child(proc) -> None:
-    """End the simulated device we started (closing its stdin asks it to stop; then terminate)."""
-    try:
-        if proc.stdin:
-            proc.stdin.close()
-        proc.wait(timeout=5)
-    except Exception:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except Exception:
-            proc.kill()
-
-
-def serve_sim_device(profile: DeviceProfile, p, spec, *, port: int = 29536, channel: str = "coexos-sim",
-                     participant="relaxed", effort=1.0, faults=(), side="right", sex="male", seed=0,
-                     duration_s: float | None = None, stop_on_stdin_eof: bool = False, out=sys.stdout,
-                     plant: str = "mujoco"):
-    """Run the simulated device in real time behind a socketcand server on 127.0.0.1:``port``
-    until ``duration_s``, Ctrl-C, or (``stop_on_stdin_eof``) the parent closing our stdin."""
-    import threading
-
-    import can
-
-    from coexos_id.control.sim.hub import SocketcandHub
-    sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
-    hub = SocketcandHub(channel, port)
-    device = build_sim_device(profile, can.Bus(interface="virtual", channel=channel), p, spec, side=side, sex=sex,
-                              participant=participant, effort=effort, faults=faults, seed=seed, sync_time=False,
-                              metrics=False, plant=plant)
-    device.start()
-    print(f"listening 127.0.0.1:{hub.port} channel {channel} (python-can interface socketcand)", file=out, flush=True)
-    done = threading.Event()
-    if stop_on_stdin_eof:
-        def watch():
-            try:
-                sys.stdin.read()
-            finally:
-                done.set()
-        threading.Thread(target=watch, daemon=True).start()
-    try:
-        done.wait(duration_s)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        device.stop()
-        hub.close()
-    return device
 
 
 def _add_reference(imp, result: RunResult) -> None:

@@ -11,14 +11,13 @@ Randomness: one ``numpy.random.SeedSequence(seed, spawn_key=...)`` per
 purpose -- ``(0,)`` the device, ``(1, k, 0)`` participant ``k``'s body and
 tissue, ``(1, k, 1 + j)`` the sensors of its trial ``j``.  Participant ``k`` is
 therefore the same person whatever the cohort size, and the same seed gives
-the same bytes (on the same JAX backend and batching mode: XLA programs for CPU
-and GPU round differently).
+the same bytes on the same engine (``backend``: native, or MJX on the same JAX backend and batching
+mode -- XLA programs for CPU and GPU round differently; the engines agree to about 1e-9).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 import shutil
@@ -142,58 +141,32 @@ class CohortConfig:
 # ---------------------------------------------------------------------------
 # Simulation
 
-@functools.lru_cache(maxsize=8)
-def _batched_rollout(side: str, sex: str, substeps: int):
-    import jax
-
-    from coexos_id.experiments import simulate as experiments
-    sim = experiments.simulator(side, sex, substeps)
-    return jax.jit(jax.vmap(sim.rollout, in_axes=(0, None, None, None, None)))
-
-
 def _batch_mode(batch: str) -> str:
     if batch != "auto":
         return batch
     import jax
-    # Measured (2-core CPU, float64): vmapping 10 rollouts ran ~5x slower than a loop and took
+    # Measured (2-core CPU, float64): vmapping 10 MJX rollouts ran ~5x slower than a loop and took
     # ~6 min to compile; on a GPU the batch is what pays.
     return "loop" if jax.default_backend() == "cpu" else "vmap"
 
 
 def _simulate_group(specs_by_plan, members: list[DrawnParticipant], device: dict[str, float], side: str, sex: str,
-                    batch: str, progress: Callable[[str], None], emit: Callable) -> None:
+                    run: tuple[str, str], progress: Callable[[str], None], emit: Callable) -> None:
     """Simulate participants of one (side, sex) at 1 kHz; ``emit(member, plan index, trajectory)`` each trial
-    as soon as it is done (trajectories are not kept: 1 kHz logs of a large cohort do not fit in memory)."""
-    import jax
-
+    as soon as it is done (trajectories are not kept: 1 kHz logs of a large cohort do not fit in memory).
+    ``run``: (backend, MJX batch mode); native runs every participant x trial as a lane of one call."""
     from coexos_id.experiments import simulate as experiments
     from coexos_id.model import params
-    from coexos_id.physics.forces import default_sim_config
-    cfg = default_sim_config()
     plist = [params.from_flat({**device, **m.parameters}) for m in members]
     sim = experiments.simulator(side, sex, 1)
-    for j, (plan, spec) in enumerate(specs_by_plan):
-        q, qd, _ = protocol.reference(spec, sim.dt)
-        if batch == "vmap":
-            t0 = time.perf_counter()
-            stacked = jax.tree.map(lambda *x: np.stack(x), *plist)
-            trajs = jax.tree.map(np.asarray, _batched_rollout(side, sex, 1)(stacked, spec.condition(), q, qd, cfg))
-            rows = [jax.tree.map(lambda a, i=i: a[i], trajs) for i in range(len(members))]
-            progress(f"  {plan.suffix}: {len(members)} x {q.shape[0]} steps in {time.perf_counter() - t0:.1f} s")
-        else:
-            rows = None
-        for i, m in enumerate(members):
-            if rows is None:
-                t0 = time.perf_counter()
-                traj = jax.tree.map(np.asarray, experiments.jitted_rollout(side, sex, 1)(
-                    plist[i], spec.condition(), q, qd, cfg))
-                progress(f"  {m.id} {plan.suffix}: {q.shape[0]} steps in {time.perf_counter() - t0:.1f} s")
-            else:
-                traj = rows[i]
-            if not np.isfinite(traj.qpos).all():
-                raise FloatingPointError(f"participant {m.id}, trial {plan.suffix}: the simulation diverged with "
-                                         f"the drawn parameters; try another --seed and report the seed")
-            emit(m, j, sim, traj)
+    specs = [spec for _, spec in specs_by_plan]
+    for i, j, traj in experiments.trial_rollouts(sim, plist, specs, backend=run[0], batch=run[1],
+                                                 progress=progress):
+        if not np.isfinite(traj.qpos).all():
+            raise FloatingPointError(f"participant {members[i].id}, trial {specs_by_plan[j][0].suffix}: the "
+                                     f"simulation diverged with the drawn parameters; try another --seed and "
+                                     f"report the seed")
+        emit(members[i], j, sim, traj)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,8 +178,11 @@ class CohortResult:
 
 
 def simulate_cohort(cfg: CohortConfig, out: str | os.PathLike, *, overwrite: bool = False, batch: str = "auto",
-                    progress: Callable[[str], None] | None = None) -> CohortResult:
+                    backend: str = "auto", progress: Callable[[str], None] | None = None) -> CohortResult:
     """Draw, simulate, measure and write a cohort: ``out/dataset/`` + ``out/truth.json``.
+
+    ``backend``: ``physics.backend`` (``auto``: native on a CPU); ``batch``: how MJX runs the
+    participants of a trial (``loop``, ``vmap``; ``auto``: loop on a CPU).
 
     Refuses to replace an existing ``out/dataset`` or ``out/truth.json`` unless
     ``overwrite``; everything is written into a temporary folder beside them
@@ -224,7 +200,10 @@ def simulate_cohort(cfg: CohortConfig, out: str | os.PathLike, *, overwrite: boo
     members = [draw_participant(rng_for(cfg.seed, 1, k, 0), participant_id(k), cfg) for k in range(cfg.participants)]
     index = {m.id: k for k, m in enumerate(members)}
     specs = [(plan, cfg.spec(plan)) for plan in cfg.protocol]
-    mode = _batch_mode(batch)
+    from coexos_id.physics import backend as engines
+    engine = engines.resolve(backend)
+    run = (engine, _batch_mode(batch))
+    mode = engine if engine == "native" else f"{engine}, {run[1]}"
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=".cohort-"))
     done: dict[tuple[int, int], tuple[TrialInfo, dict]] = {}
@@ -250,7 +229,7 @@ def simulate_cohort(cfg: CohortConfig, out: str | os.PathLike, *, overwrite: boo
         for sex in sorted({m.sex for m in members}):
             group = [m for m in members if m.sex == sex]
             progress(f"simulating {len(group)} {sex} participant(s) x {len(specs)} trials ({mode}) ...")
-            _simulate_group(specs, group, device, cfg.side, sex, mode, progress, emit)
+            _simulate_group(specs, group, device, cfg.side, sex, run, progress, emit)
         order = sorted(done)                      # participant, then protocol order
         trials = tuple(done[key][0] for key in order)
         truth_trials = {done[key][0].id: done[key][1] for key in order}

@@ -1,9 +1,16 @@
-"""Simulating the paper's trials end to end: protocol -> rollout -> trial columns and summary figures."""
+"""Simulating the paper's trials end to end: protocol -> rollout -> trial columns and summary figures.
+
+Every function takes ``backend`` (:mod:`coexos_id.physics.backend`): ``"native"`` (the C plugin,
+``mujoco.rollout`` on all cores, nothing to compile), ``"mjx"`` (compiled JAX) or ``"auto"`` (native
+when JAX computes on the CPU).  They agree to about 1e-9 (``tests/test_native.py``).
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import time
+from collections.abc import Callable, Iterator, Sequence
 
 import jax
 import numpy as np
@@ -12,8 +19,13 @@ from coexos_id.data import trialio
 from coexos_id.experiments import protocol
 from coexos_id.model import names
 from coexos_id.model.params import Params
+from coexos_id.physics import backend as engines
 from coexos_id.physics.forces import SimConfig, default_sim_config
 from coexos_id.physics.sim import Simulator, Trajectory
+
+# Host memory one native mujoco.rollout call may fill with its per-step states (trial_rollouts
+# runs more lanes as several calls).
+NATIVE_CALL_BYTES = 1 << 30
 
 
 @functools.lru_cache(maxsize=8)
@@ -22,22 +34,79 @@ def simulator(side: str = "right", sex: str = "male", substeps: int = 10) -> Sim
 
 
 @functools.lru_cache(maxsize=8)
-def jitted_rollout(side: str = "right", sex: str = "male", substeps: int = 10):
-    """One compiled rollout per (side, sex, substeps); reused by every caller in the process."""
-    return jax.jit(simulator(side, sex, substeps).rollout)
+def batched_rollout(side: str = "right", sex: str = "male", substeps: int = 10):
+    """The MJX rollout vmapped over parameter sets (their leading axis), compiled once per (side, sex, substeps)."""
+    return jax.jit(jax.vmap(simulator(side, sex, substeps).rollout, in_axes=(0, None, None, None, None)))
 
 
 def simulate(spec: protocol.TrialSpec, p: Params, *, side: str = "right", sex: str = "male",
-             substeps: int = 10, cfg: SimConfig | None = None) -> tuple[Simulator, Trajectory, np.ndarray]:
+             substeps: int = 10, cfg: SimConfig | None = None,
+             backend: str = "auto") -> tuple[Simulator, Trajectory, np.ndarray]:
     """Simulate one trial; returns the simulator, the trajectory (NumPy) and the phase of each sample."""
     sim = simulator(side, sex, substeps)
     q, qd, phase = protocol.reference(spec, sim.dt)
-    traj = jitted_rollout(side, sex, substeps)(p, spec.condition(), q, qd, cfg or default_sim_config())
-    traj = jax.tree.map(np.asarray, traj)
+    traj = engines.rollout(sim, p, spec.condition(), q, qd, cfg or default_sim_config(), backend=backend)
     if not np.isfinite(traj.qpos).all():
         raise FloatingPointError("the simulation diverged (non-finite state); check the parameters "
                                  "(very stiff tissue or tiny masses need a smaller time step)")
     return sim, traj, phase[: traj.time_s.size * substeps: substeps]
+
+
+def trial_rollouts(sim: Simulator, ps: Sequence[Params], specs: Sequence[protocol.TrialSpec],
+                   cfg: SimConfig | None = None, *, backend: str = "auto", batch: str = "loop",
+                   progress: Callable[[str], None] | None = None) -> Iterator[tuple[int, int, Trajectory]]:
+    """Every trial ``specs[j]`` with every parameter set ``ps[i]``: yields ``(i, j, trajectory)`` (NumPy).
+
+    ``native``: all pairs are lanes of ``mujoco.rollout`` calls on all cores (as many per call as
+    :data:`NATIVE_CALL_BYTES` allows); ``mjx``: per trial, a loop over the parameter sets
+    (``batch="loop"``, one compiled rollout) or one vmapped call (``"vmap"``, pays on accelerators).
+    Trajectories are yielded as they come and not kept.
+    """
+    cfg = cfg or default_sim_config()
+    progress = progress or (lambda line: None)
+    refs = [protocol.reference(s, sim.dt)[:2] for s in specs]
+    if engines.resolve(backend) == "native":
+        yield from _native_rollouts(sim, ps, specs, refs, cfg, progress)
+        return
+    for j, (spec, (q, qd)) in enumerate(zip(specs, refs)):
+        if batch == "vmap":
+            t0 = time.perf_counter()
+            stacked = jax.tree.map(lambda *x: np.stack(x), *ps)
+            trajs = jax.tree.map(np.asarray, batched_rollout(sim.side, sim.sex, sim.substeps)(
+                stacked, spec.condition(), q, qd, cfg))
+            progress(f"  trial {j + 1}/{len(specs)}: {len(ps)} x {q.shape[0]} steps in "
+                     f"{time.perf_counter() - t0:.1f} s (mjx, vmap)")
+            for i in range(len(ps)):
+                yield i, j, jax.tree.map(lambda a, i=i: a[i], trajs)
+            continue
+        for i, p in enumerate(ps):
+            t0 = time.perf_counter()
+            traj = engines.rollout(sim, p, spec.condition(), q, qd, cfg, backend="mjx")
+            progress(f"  set {i + 1}/{len(ps)}, trial {j + 1}/{len(specs)}: {q.shape[0]} steps in "
+                     f"{time.perf_counter() - t0:.1f} s (mjx)")
+            yield i, j, traj
+
+
+def _native_rollouts(sim, ps, specs, refs, cfg, progress) -> Iterator[tuple[int, int, Trajectory]]:
+    """:func:`trial_rollouts` on the native engine: the (set, trial) lanes in calls of bounded memory."""
+    import mujoco
+
+    from coexos_id.physics.native import engine
+    m = engines.pool_for(sim).template
+    row = mujoco.mj_stateSize(m, engine.STATE_SPEC) + m.nsensordata + m.nq + m.nv + 17
+    lanes = [(i, j) for i in range(len(ps)) for j in range(len(specs))]
+    per_lane = 8 * row * max(q.shape[0] for q, _ in refs)
+    step = max(engines.default_threads(len(lanes)), NATIVE_CALL_BYTES // per_lane)
+    for start in range(0, len(lanes), step):
+        group = lanes[start:start + step]
+        t0 = time.perf_counter()
+        trajs = engines.rollout_lanes(sim, [ps[i] for i, _ in group], [specs[j].condition() for _, j in group],
+                                      [refs[j][0] for _, j in group], [refs[j][1] for _, j in group], cfg)
+        steps = sum(refs[j][0].shape[0] for _, j in group)
+        progress(f"  trials {start + 1}-{start + len(group)} of {len(lanes)}: {steps} steps in "
+                 f"{time.perf_counter() - t0:.1f} s (native)")
+        for (i, j), traj in zip(group, trajs):
+            yield i, j, traj
 
 
 def trial_columns(sim: Simulator, traj: Trajectory) -> dict[str, np.ndarray]:
@@ -107,9 +176,11 @@ def effective_r2_torque_nm(t2_loaded: np.ndarray, t2_unloaded: np.ndarray) -> np
     return t2_loaded - t2_unloaded
 
 
-def r2_torque_reduction(p: Params, *, side: str = "right", sex: str = "male", **spec_kw) -> dict[str, float]:
+def r2_torque_reduction(p: Params, *, side: str = "right", sex: str = "male", backend: str = "auto",
+                        **spec_kw) -> dict[str, float]:
     """Experiment IV: mean |effective T2| locked vs released over the 45-120-45 cycle, and the drop [%]."""
-    runs = {k: simulate(s, p, side=side, sex=sex) for k, s in protocol.experiment_iv_set(**spec_kw).items()}
+    specs = protocol.experiment_iv_set(**spec_kw)
+    runs = {k: simulate(s, p, side=side, sex=sex, backend=backend) for k, s in specs.items()}
     t2 = {k: traj.torque_sensor_nm[:, 1] for k, (_, traj, _) in runs.items()}
     cycle = runs["locked"][2] >= 3
     mean_eff = {k: float(np.mean(np.abs(effective_r2_torque_nm(t2[k], t2["unloaded"])[cycle])))

@@ -51,9 +51,9 @@ def predicted_fall(J: np.ndarray, r: np.ndarray) -> float:
 class LMOptions:
     """Settings of :func:`levenberg_marquardt`.
 
-    Each iteration tries ``lm_step(J, r, lam)``, raising lambda x4, then x8, x16, ... until the cost
-    falls (``tries`` times at most, and only while the linear model of the step predicts a fall of at
-    least ``tolerance`` of the cost), and lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0
+    Each iteration tries ``lm_step(J, r, lam)``, raising lambda x4 until the cost falls (``tries``
+    times at most, and only while the linear model of the step predicts a fall of at least
+    ``tolerance`` of the cost), and lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0
     scales a step down so that its largest entry among the first ``clipped`` (None: all) is at most
     that (a trust region in unconstrained units).  Stops when the undamped Gauss-Newton step
     predicts a fall below ``tolerance`` of the cost (:func:`predicted_fall`), no step lowers the cost,
@@ -190,7 +190,6 @@ def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, 
     (``st.J``, ``st.n_fd``, ``st.lam`` are updated in place).
     """
     for attempt in range(2):
-        up = LAMBDA_UP
         for _ in range(options.tries):
             du = options.clip(lm_step(st.J, st.r, st.lam))
             if cost - 0.5 * float(np.sum((st.r + st.J @ du) ** 2)) < options.tolerance * cost:
@@ -199,8 +198,7 @@ def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, 
             cost_new = cost_of(r_new)
             if cost_new < cost:
                 return du, r_new, cost_new
-            st.lam *= up
-            up *= 2.0       # each further refusal doubles the factor (Nielsen): the range is covered in few tries
+            st.lam *= LAMBDA_UP     # a fixed factor: on a rough cost the step that helps lies between
         if guard is None or attempt == 1:
             return None
         log.info("%s: no step of the exact Jacobian helps; retrying with central differences", where)

@@ -1,7 +1,8 @@
-"""The physics beyond the MJCF: force laws (NumPy and JAX), the MJX step and rollout, the C engines.
+"""The physics beyond the MJCF: force laws (NumPy and JAX), two engines, one interface.
 
 ``forcelaws`` imports no JAX (the controller uses it); ``forces`` assembles the laws for one step
-in JAX; ``sim`` runs it in MJX; ``reference`` runs the same step in C MuJoCo with the forces called
-from Python; ``native/`` is the same physics as a MuJoCo engine plugin in C (``mujoco.rollout`` at
-C speed; parity with both in ``tests/test_native.py``).
+in JAX; ``sim`` runs it in MJX; ``native/`` is the same physics as a MuJoCo engine plugin in C
+(``mujoco.rollout`` at C speed); ``backend`` is the one interface to both (``native`` the default
+on a CPU).  Parity: ``tests/test_native.py`` (native against C MuJoCo stepped with the JAX law),
+``tests/test_parity.py`` (native against MJX).
 """

@@ -115,7 +115,12 @@ def rollout_lanes(sim: Simulator, ps: Sequence[Params], conds: Sequence[Conditio
         engine.write_native_params(m, p, c, cfg, sim.sex)
     for length in sorted({q.shape[0] for q, _ in refs}):
         lanes = [i for i in range(n) if refs[i][0].shape[0] == length]
-        z0 = np.stack([engine.initial_state(models[i], sim.initial_qpos(refs[i][0][0], np)) for i in lanes])
+        starts: dict[bytes, np.ndarray] = {}       # the start state depends on q_ref[0] only
+        for i in lanes:
+            key = refs[i][0][0].tobytes()
+            if key not in starts:
+                starts[key] = engine.initial_state(models[i], sim.initial_qpos(refs[i][0][0], np))
+        z0 = np.stack([starts[refs[i][0][0].tobytes()] for i in lanes])
         ctrl = np.stack([engine.controls(*refs[i]) for i in lanes])
         threads = nthread or default_threads(len(lanes))
         states, sens = engine.rollout_batch([models[i] for i in lanes], z0, ctrl, nthread=threads,

@@ -2,9 +2,9 @@
 
 Each force law is a pure ``jax.numpy`` function with units and shapes in its
 docstring.  :func:`generalized_forces` assembles them for one simulation step
-from a :class:`Snapshot` of the kinematics, which either the MJX step
-(``sim.py``) or the C-MuJoCo reference step (``reference.py``) fills in, so
-both simulators run exactly the same maths.
+from a :class:`Snapshot` of the kinematics, which the MJX step (``sim.py``)
+fills in; the native engine's C plugin (``native/coexos_plugin.c``) computes the
+same maths in C (checked against this law to ~1e-13 by ``tests/test_native.py``).
 
 Stiff velocity terms (Coulomb friction smoothed with a small velocity scale,
 locks) are integrated *linearly implicitly*: their local slope ``dF/dv >= 0``

@@ -6,7 +6,7 @@ One simulation step (:func:`Simulator.step`)::
     -> fwd_velocity -> fwd_actuation -> fwd_acceleration -> Euler (damping implicit)
 
 which is MuJoCo's ``mj_step1``/``mj_step2`` split with our forces in between;
-``reference.py`` runs the same split in C MuJoCo.  There is no constraint
+``native/`` runs the same split in C MuJoCo (the plugin's passive stage).  There is no constraint
 solver in the step (the model has no equalities, limits or contacts), so
 forward- and reverse-mode AD both work.
 

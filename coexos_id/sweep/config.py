@@ -35,12 +35,22 @@ Format (``fit/sweeps/*.toml`` are worked examples)::
     trajectories = false          # also store trajectories (zarr)
     trajectory_every = 1          # keep every k-th logged sample
 
-    [run]                         # execution only: never changes the results
-    x64 = false
-    chunk_size = "auto"           # or an integer (samples per compiled call, all devices together)
-    max_chunk_size = 16384        # default: 4096 per accelerator, 64 per CPU device
-    memory_fraction = 0.6         # of the free device memory a chunk may use
+    [run]                         # execution only: changes the results at most by rounding
+    backend = "auto"              # "native" | "mjx" | "auto" (native when JAX computes on the CPU)
+    x64 = false                   # MJX's precision (the native engine computes in float64 always)
+    chunk_size = "auto"           # or an integer (samples per call, all devices / threads together)
+    max_chunk_size = 16384        # default: 4096 per accelerator, 64 per CPU device, 16 per native thread
+    memory_fraction = 0.6         # of the free device (native: host) memory a chunk may use
     # memory_limit_gb = 8.0       # memory per device, instead of asking the device
+
+``run.backend``: ``"native"`` runs every (sample, experiment) as a lane of ``mujoco.rollout`` on
+all cores with the C plugin's physics (:mod:`coexos_id.sweep.native`: nothing compiles, and on a
+CPU it is at least as fast as the batched MJX program, ``benchmarks/sweep_throughput``); ``"mjx"`` compiles one
+JAX program and shards the samples over the devices (:mod:`coexos_id.sweep.execute`; the choice
+for GPUs).  The two agree to rounding (float64: within
+1e-9 of each value, ``tests/test_sweep.py``) and write the same files; a sweep resumes only
+on the backend it was started with.  ``x64 = false`` with the native backend stores float32
+trajectories of float64 results.
 
 The file is parsed by :func:`coexos_id.fileio.parse_toml`; each table is checked by
 :func:`coexos_id.fileio.check_table` against its dataclass below (``SweepTable``, ``RunSettings``,

@@ -1,4 +1,5 @@
-"""The compiled chunk program of a sweep: jit(shard_map(vmap over samples(vmap over experiments))).
+"""The compiled chunk program of a sweep (``run.backend = "mjx"``): jit(shard_map(vmap over samples(vmap
+over experiments))).  The native backend's counterpart is :mod:`coexos_id.sweep.native`.
 
 **Execution.**  A chunk is a fixed number of samples; its leading axis is
 sharded over a 1-D ``Mesh`` of the devices (``jax.sharding``, axis
@@ -79,10 +80,19 @@ class Executor:
     values_sharding: object
     dtype: object
     compiled_bytes: int | None
+    pads = True                   # every chunk has the compiled shape: the last one is padded to it
 
     def dispatch(self, values: np.ndarray):
         """Start one chunk (values (padded_chunk, P)); returns device arrays (asynchronous)."""
         return self.compiled(_global(values.astype(self.dtype), self.values_sharding), *self.consts)
+
+    @staticmethod
+    def fetch(result):
+        """A dispatched chunk's results on the host (NumPy)."""
+        return to_host(result)
+
+    def devices_text(self) -> list[str]:
+        return [str(d) for d in self.values_sharding.mesh.devices.flat]
 
 
 _COMPILED: dict = {}

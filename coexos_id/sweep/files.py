@@ -36,17 +36,24 @@ SAMPLE = "sample"
 
 
 # What the numbers depend on besides the configuration: every module whose code computes them
-# (the model, the physics, the references, the compiled program and its metrics, the design and
-# the table's columns) and the library versions.  A resume refuses to mix results of different code.
+# (the model, the physics -- MJX and the native engine: its C source, the flags it is built with and
+# the code that loads and drives it --, the references, both chunk executors and their metrics, the
+# design and the table's columns) and the library versions.  A resume refuses to mix results of
+# different code.
 _CODE_FILES = ("model/names.py", "model/params.py", "model/units.py", "model/anthropometry.py",
                "model/kinematics.py", "model/build.py", "physics/forcelaws.py", "physics/forces.py",
-               "physics/sim.py", "experiments/protocol.py", "experiments/simulate.py", "sweep/design.py",
-               "sweep/plan.py", "sweep/execute.py", "sweep/metrics.py", "sweep/files.py")
+               "physics/sim.py", "physics/backend.py", "physics/native/coexos_plugin.c",
+               "physics/native/build.py", "physics/native/library.py", "physics/native/engine.py",
+               "experiments/protocol.py", "experiments/simulate.py", "sweep/design.py", "sweep/plan.py",
+               "sweep/execute.py", "sweep/native.py", "sweep/metrics.py", "sweep/files.py")
 
 
 def _code_text(path: Path) -> str:
-    """A module's syntax tree without docstrings: edits of comments and documentation do not count."""
+    """A module's syntax tree without docstrings: edits of comments and documentation do not count.
+    Other sources (the plugin's C) count byte for byte."""
     import ast
+    if path.suffix != ".py":
+        return path.read_text()
     tree = ast.parse(path.read_text())
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
@@ -56,12 +63,15 @@ def _code_text(path: Path) -> str:
     return ast.dump(tree, include_attributes=False)
 
 
-def code_digest() -> str:
-    """Digest of the code and models that compute a sweep's numbers, and of the library versions."""
+def code_digest(pkg: Path | None = None) -> str:
+    """Digest of the code and models that compute a sweep's numbers, and of the library versions.
+
+    ``pkg``: the package directory (default: this one; tests pass an edited copy), with ``models/`` beside it.
+    """
     import hashlib
     from importlib import metadata
     h = hashlib.sha256()
-    pkg = Path(__file__).resolve().parents[1]
+    pkg = Path(__file__).resolve().parents[1] if pkg is None else Path(pkg)
     for name in _CODE_FILES:
         h.update(name.encode() + _code_text(pkg / name).encode())
     for xml in sorted((pkg.parent / "models").glob("*.xml")):
@@ -203,8 +213,8 @@ def clear(out: Path) -> None:
             p.unlink()
 
 
-def consolidate(out: Path, cfg: SweepConfig, pl: Plan, digest: str) -> None:
-    """Parts -> results.parquet (atomic), then remove the parts."""
+def consolidate(out: Path, cfg: SweepConfig, pl: Plan, digest: str, backend: str) -> None:
+    """Parts -> results.parquet (atomic), then remove the parts; ``backend``: the engine that computed them."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     tables = [pq.read_table(part_path(out, k)) for k in range(pl.n_chunks)]
@@ -214,7 +224,7 @@ def consolidate(out: Path, cfg: SweepConfig, pl: Plan, digest: str) -> None:
     meta = {"format": FORMAT, "version": FORMAT_VERSION, "name": cfg.name, "digest": digest,
             "parameters": list(cfg.names), "experiments": list(cfg.labels), "units": units_of(cfg),
             "design": cfg.design, "seed": cfg.seed, "chunk_size": pl.chunk_size, "x64": cfg.run.x64,
-            "window_phases": list(cfg.window_phases)}
+            "window_phases": list(cfg.window_phases), "backend": backend}
     table = table.replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
     write(out / RESULTS, lambda t: pq.write_table(table, t))
     shutil.rmtree(out / PARTS, ignore_errors=True)

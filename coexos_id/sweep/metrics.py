@@ -1,4 +1,6 @@
-"""Figures of merit of one simulated trial, as pure JAX functions (vmapped over samples and experiments).
+"""Figures of merit of one simulated trial, as pure array functions: JAX (traced, vmapped over samples and
+experiments, the ``mjx`` backend) or NumPy (one trial at a time, the ``native`` backend), chosen by the
+type of the inputs (:func:`array_module`), so both backends compute the same formulas.
 
 Every metric is computed over a *window*: the logged samples whose protocol
 phase is in the sweep's ``window_phases`` (default 3-5, the 45-120-45 deg
@@ -26,6 +28,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from coexos_id.model import names
 
@@ -73,16 +76,23 @@ def metric_names(groups) -> list[str]:
 # ---------------------------------------------------------------------------
 # Masked reductions (axis 0 = time)
 
+def array_module(*arrays):
+    """``numpy`` when every input is a NumPy array or scalar, else ``jax.numpy`` (traced or JAX arrays)."""
+    return np if all(isinstance(a, (np.ndarray, np.generic)) for a in arrays) else jnp
+
+
 def masked_max(x, mask):
     """Max over the samples where ``mask``. (T, ...) , (T,) -> (...)"""
+    xp = array_module(x, mask)
     m = mask.reshape(mask.shape + (1,) * (x.ndim - 1))
-    return jnp.max(jnp.where(m, x, -jnp.inf), axis=0)
+    return xp.max(xp.where(m, x, -xp.inf), axis=0)
 
 
 def masked_rms(x, mask):
     """Root mean square over the samples where ``mask``. (T, ...), (T,) -> (...)"""
+    xp = array_module(x, mask)
     m = mask.reshape(mask.shape + (1,) * (x.ndim - 1)).astype(x.dtype)
-    return jnp.sqrt(jnp.sum(m * x * x, axis=0) / jnp.maximum(jnp.sum(m, axis=0), 1.0))
+    return xp.sqrt(xp.sum(m * x * x, axis=0) / xp.maximum(xp.sum(m, axis=0), 1.0))
 
 
 def loop_area(x, y, mask):
@@ -92,18 +102,20 @@ def loop_area(x, y, mask):
     conditioned); positive for a counter-clockwise loop in the (x right,
     y up) plane.  (T,), (T,), (T,) -> ()
     """
-    first = jnp.argmax(mask)
-    last = mask.shape[0] - 1 - jnp.argmax(mask[::-1])
+    xp = array_module(x, y, mask)
+    first = xp.argmax(mask)
+    last = mask.shape[0] - 1 - xp.argmax(mask[::-1])
     xr, yr = x - x[first], y - y[first]
     seg = mask[:-1] & mask[1:]
     cross = xr[:-1] * yr[1:] - xr[1:] * yr[:-1]
     closing = xr[last] * yr[first] - xr[first] * yr[last]      # zero after centring; kept for clarity
-    return 0.5 * (jnp.sum(jnp.where(seg, cross, 0.0)) + closing)
+    return 0.5 * (xp.sum(xp.where(seg, cross, 0.0)) + closing)
 
 
 def range_excess(q, lo, hi):
     """Distance beyond ``[lo, hi]`` (0 inside). (T, n), (n,), (n,) -> (T, n)"""
-    return jnp.maximum(jnp.maximum(lo - q, q - hi), 0.0)
+    xp = array_module(q, lo, hi)
+    return xp.maximum(xp.maximum(lo - q, q - hi), 0.0)
 
 
 # ---------------------------------------------------------------------------
@@ -112,14 +124,16 @@ def trial_metrics(traj, phase, valid, window_phases, lay: MetricLayout) -> jax.A
     """All metrics of one trial as one vector, in ``metric_names(lay.groups)`` order.
 
     ``traj``: a ``sim.Trajectory`` (T log samples); ``phase`` (T,) int; ``valid``
-    (T,) bool (False on padding beyond the horizon); ``window_phases`` (K,) int.
+    (T,) bool (False on padding beyond the horizon); ``window_phases`` (K,) int.  All NumPy: computed
+    in NumPy (the ``native`` backend); else in JAX.
     """
     qpos = traj.qpos
+    xp = array_module(qpos, traj.torque_sensor_nm, traj.tissue_force_n, phase, valid, window_phases)
     dtype = qpos.dtype
-    win = valid & jnp.isin(phase, window_phases)
-    finite = jnp.all(jnp.where(valid[:, None], jnp.isfinite(qpos), True))
+    win = valid & xp.isin(phase, window_phases)
+    finite = xp.all(xp.where(valid[:, None], xp.isfinite(qpos), True))
     out = []
-    d = qpos[:, jnp.array(lay.slider_qpos)]
+    d = qpos[:, xp.array(lay.slider_qpos)]
     if "d_max" in lay.groups:
         out.append(masked_max(d, win))
     if "loop_area" in lay.groups:
@@ -127,25 +141,26 @@ def trial_metrics(traj, phase, valid, window_phases, lay: MetricLayout) -> jax.A
         out.append(loop_area(phi, d[:, 2], win)[None])
     if "torque" in lay.groups:
         tau = traj.torque_sensor_nm
-        out += [masked_max(jnp.abs(tau), win), masked_rms(tau, win)]
+        out += [masked_max(xp.abs(tau), win), masked_rms(tau, win)]
     if "cuff_force" in lay.groups:
-        f = jnp.sqrt(jnp.sum(traj.tissue_force_n ** 2, axis=-1))          # (T, 2)
+        f = xp.sqrt(xp.sum(traj.tissue_force_n ** 2, axis=-1))          # (T, 2)
         out.append(masked_max(f, win))
     if "range" in lay.groups:
-        q = qpos[:, jnp.array(lay.passive_qpos)]
-        exc = range_excess(q, jnp.asarray(lay.passive_lo, dtype), jnp.asarray(lay.passive_hi, dtype))
+        q = qpos[:, xp.array(lay.passive_qpos)]
+        exc = range_excess(q, xp.asarray(lay.passive_lo, dtype), xp.asarray(lay.passive_hi, dtype))
         out.append(masked_max(exc, win))
-        out.append((jnp.sum(win & jnp.any(exc > 0.0, axis=1)) * lay.log_dt)[None].astype(dtype))
-    vec = jnp.concatenate([jnp.atleast_1d(o).astype(dtype) for o in out])
-    vec = jnp.where(finite, vec, jnp.nan)
-    return jnp.concatenate([vec, (~finite).astype(dtype)[None]])
+        out.append((xp.sum(win & xp.any(exc > 0.0, axis=1)) * lay.log_dt)[None].astype(dtype))
+    vec = xp.concatenate([xp.atleast_1d(o).astype(dtype) for o in out])
+    vec = xp.where(finite, vec, xp.nan)
+    return xp.concatenate([vec, (~finite).astype(dtype)[None]])
 
 
 def trajectory_record(traj, lay: MetricLayout, every: int) -> dict[str, jax.Array]:
     """The stored part of a trajectory, every ``every``-th log sample."""
     sl = slice(None, None, every)
-    return {"d_m": traj.qpos[sl][:, jnp.array(lay.slider_qpos)],
-            "angle_rad": traj.qpos[sl][:, jnp.array(lay.active_qpos)],
+    xp = array_module(traj.qpos)
+    return {"d_m": traj.qpos[sl][:, xp.array(lay.slider_qpos)],
+            "angle_rad": traj.qpos[sl][:, xp.array(lay.active_qpos)],
             "torque_nm": traj.torque_sensor_nm[sl],
             "tissue_force_n": traj.tissue_force_n[sl]}
 

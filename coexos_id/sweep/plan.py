@@ -3,7 +3,9 @@
 :class:`SweepInputs` holds the simulator, the base parameters and the experiments' references padded
 to one length (built once per sweep, NumPy).  :func:`plan_chunks` turns the bytes one sample needs
 into a chunk size that fits the devices' memory, and refuses, before anything is compiled, a sweep
-that cannot fit.
+that cannot fit.  The ``native`` backend (:mod:`coexos_id.sweep.native`) plans the same way with the
+host's memory and its own per-sample figure (:func:`native_bytes_per_sample`), on one "device" (its
+threads share one chunk).
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ STATE_FACTOR = 4
 # Default largest chunk per device (run.max_chunk_size overrides): the batch where the
 # throughput levels off (benchmarks/sweep_throughput).
 ACCELERATOR_CHUNK, CPU_CHUNK = 4096, 64
+# The native engine's default largest chunk per thread: mujoco.rollout's throughput is flat beyond a
+# few lanes per thread, and more only delays progress reports and resume points.
+NATIVE_CHUNK_PER_THREAD = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,10 +46,14 @@ class SweepInputs:
     phase: np.ndarray             # (E, T_log) int32, -1 on padding
     valid: np.ndarray             # (E, T_log) bool
     n_steps: tuple[int, ...]      # simulated steps of each experiment (without padding)
+    backend: str = "mjx"          # resolved run.backend: "native" | "mjx"
 
     @property
     def steps_per_sample(self) -> int:
-        """Simulation steps computed per sample (padding included: that is what the device runs)."""
+        """Simulation steps computed per sample (MJX: padding included, that is what the device runs;
+        native: each experiment's own horizon)."""
+        if self.backend == "native":
+            return int(sum(self.n_steps))
         return int(self.q_ref.shape[0] * self.q_ref.shape[1])
 
 
@@ -55,6 +64,7 @@ def build_inputs(cfg: SweepConfig) -> SweepInputs:
     from coexos_id.experiments import protocol
     from coexos_id.experiments import simulate as experiments
     from coexos_id.model import paramfile, params
+    from coexos_id.physics import backend
     from coexos_id.physics import forces as physics
     sim = experiments.simulator(cfg.side, cfg.sex, cfg.substeps)
     base = paramfile.load(cfg.base_params) if cfg.base_params else params.default_params()
@@ -78,7 +88,8 @@ def build_inputs(cfg: SweepConfig) -> SweepInputs:
     conds = [e.spec().condition() for e in cfg.experiments]
     conds = jax.tree.map(lambda *x: np.stack(x), *conds)
     return SweepInputs(cfg, sim, base, physics.default_sim_config(), conds, np.stack(qs), np.stack(qds),
-                       np.stack(phases), np.stack(valids), tuple(len(r[0]) for r in refs))
+                       np.stack(phases), np.stack(valids), tuple(len(r[0]) for r in refs),
+                       backend.resolve(cfg.run.backend))
 
 
 def inputs_digest(inputs: SweepInputs) -> str:
@@ -96,7 +107,7 @@ def inputs_digest(inputs: SweepInputs) -> str:
 
 
 def bytes_per_sample(inputs: SweepInputs) -> int:
-    """Estimated device bytes one sample needs inside the compiled program.
+    """Estimated device bytes one sample needs inside the compiled program (native: :func:`native_bytes_per_sample`).
 
     The rollout's logged trajectory (``lax.scan`` stacks it: T_log rows of
     qpos, qvel, q_ref, torques, tissue forces) dominates for long trials; the
@@ -107,6 +118,8 @@ def bytes_per_sample(inputs: SweepInputs) -> int:
     from mujoco import mjx
 
     from coexos_id.sweep.metrics import TRAJECTORY_WIDTH, metric_names
+    if inputs.backend == "native":
+        return native_bytes_per_sample(inputs)
     cfg, sim = inputs.cfg, inputs.sim
     isz = 8 if cfg.run.x64 else 4
     n_exp, t_log = inputs.phase.shape
@@ -118,15 +131,43 @@ def bytes_per_sample(inputs: SweepInputs) -> int:
     return int(n_exp * per_exp)
 
 
+def native_bytes_per_sample(inputs: SweepInputs) -> int:
+    """Estimated host bytes one sample needs on the native engine (float64, one lane per experiment).
+
+    ``mujoco.rollout`` returns the state and the sensor data after *every* step (not only the logged
+    ones), which dominates; then each lane's model copy, its sampled trajectory (padded to the
+    common length) and, with ``output.trajectories``, the stored part, counted twice (one chunk is
+    written while the next computes).
+    """
+    import mujoco
+
+    from coexos_id.physics import backend
+    from coexos_id.physics.native import engine
+    from coexos_id.sweep.metrics import TRAJECTORY_WIDTH
+    m = backend.pool_for(inputs.sim).template
+    nstate = mujoco.mj_stateSize(m, engine.STATE_SPEC)
+    n_exp, t_log = inputs.phase.shape
+    row = inputs.sim.mj.nq + inputs.sim.mj.nv + 5 + 5 + 6 + 1
+    per_lane = [8 * (n * (nstate + m.nsensordata) + t_log * row) + MODEL_BYTES for n in inputs.n_steps]
+    out = sum(per_lane)
+    if inputs.cfg.trajectories:
+        out += 2 * n_exp * math.ceil(t_log / inputs.cfg.trajectory_every) * TRAJECTORY_WIDTH * 8
+    return int(out)
+
+
+# Host bytes of one native model copy, rounded up (the scene's MjModel with the plugin: 0.16 MiB measured).
+MODEL_BYTES = 256 * 1024
+
+
 def free_device_memory(device, n_host_devices: int) -> tuple[int, str]:
     """Free memory of one device [bytes] and where the figure comes from.
 
-    Accelerators report it (``memory_stats``); CPU devices share the host's
-    available memory (``/proc/meminfo``), split between them.
+    Accelerators report it (``memory_stats``); CPU devices (and ``device=None``: the host) share the
+    host's available memory (``/proc/meminfo``), split between them.
     """
     stats = None
     try:
-        stats = device.memory_stats()
+        stats = None if device is None else device.memory_stats()
     except Exception:       # some backends raise instead of returning None
         stats = None
     if stats and "bytes_limit" in stats:
@@ -140,7 +181,8 @@ def free_device_memory(device, n_host_devices: int) -> tuple[int, str]:
         pass
     if avail is None:
         avail = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    return int(avail // max(n_host_devices, 1)), "host memory available / CPU devices"
+    source = "host memory available" if device is None else "host memory available / CPU devices"
+    return int(avail // max(n_host_devices, 1)), source
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,21 +217,21 @@ def gib(b: float) -> str:
 
 def plan_chunks(inputs: SweepInputs, n_samples: int, devices, chunk_size: int | None = None,
                 key: str = "run.chunk_size") -> Plan:
-    """Chunk size for ``n_samples`` on ``devices``; :class:`SweepConfigError` if it cannot fit."""
+    """Chunk size for ``n_samples`` on ``devices``; :class:`SweepConfigError` if it cannot fit.
+
+    The native backend ignores ``devices``: one chunk runs on the host's threads (``n_devices = 1``).
+    """
     run = inputs.cfg.run
-    nd = len(devices)
+    native = inputs.backend == "native"
+    nd = 1 if native else len(devices)
     bps = bytes_per_sample(inputs)
-    if run.memory_limit_bytes:
-        free, source = run.memory_limit_bytes, "run.memory_limit_gb"
-    else:
-        local = [d for d in devices if d.process_index == devices[0].process_index]
-        host = sum(d.platform == "cpu" for d in local) or 1
-        free, source = free_device_memory(devices[0], host)
+    free, source = _free_memory(inputs, devices)
     usable = int(free * run.memory_fraction)
     src = inputs.cfg.source
+    where = "host" if native else "device"
     if bps > usable:
         raise SweepConfigError(
-            f"{src}: one sample needs about {gib(bps)} of device memory but {gib(usable)} is usable "
+            f"{src}: one sample needs about {gib(bps)} of {where} memory but {gib(usable)} is usable "
             f"({run.memory_fraction:g} x {gib(free)} free, {source}); shorten experiments[*].seconds, raise "
             f"sweep.substeps, or turn off output.trajectories")
     max_per_dev = usable // bps
@@ -198,15 +240,35 @@ def plan_chunks(inputs: SweepInputs, n_samples: int, devices, chunk_size: int | 
         per_dev = math.ceil(chunk_size / nd)
         if per_dev > max_per_dev:
             raise SweepConfigError(
-                f"{src}: {key} = {chunk_size} needs about {gib(per_dev * bps)} per device "
+                f"{src}: {key} = {chunk_size} needs about {gib(per_dev * bps)} per {where} "
                 f"({per_dev} samples x {gib(bps)}) but {gib(usable)} is usable ({run.memory_fraction:g} x "
                 f"{gib(free)} free, {source}); use at most {max_per_dev * nd} (or \"auto\")")
     else:
         # Per-device batches past a few thousand (GPU) or a few dozen (CPU) gain little speed
         # and lose progress reports and resume granularity.
-        cap = run.max_chunk_size or nd * (CPU_CHUNK if devices[0].platform == "cpu" else ACCELERATOR_CHUNK)
+        cap = run.max_chunk_size or _default_cap(inputs, devices)
         per_dev = min(max_per_dev, max(cap // nd, 1), math.ceil(n_samples / nd))
         n_chunks = math.ceil(n_samples / (per_dev * nd))
         per_dev = math.ceil(math.ceil(n_samples / n_chunks) / nd)          # balance: least padding
         chunk_size = per_dev * nd
     return Plan(n_samples, int(chunk_size), nd, bps, usable, source)
+
+
+def _free_memory(inputs: SweepInputs, devices) -> tuple[int, str]:
+    """Memory a chunk may take per device (native: of the host) and where the figure comes from."""
+    run = inputs.cfg.run
+    if run.memory_limit_bytes:
+        return run.memory_limit_bytes, "run.memory_limit_gb"
+    if inputs.backend == "native":
+        return free_device_memory(None, 1)
+    local = [d for d in devices if d.process_index == devices[0].process_index]
+    host = sum(d.platform == "cpu" for d in local) or 1
+    return free_device_memory(devices[0], host)
+
+
+def _default_cap(inputs: SweepInputs, devices) -> int:
+    """The largest chunk when ``run.max_chunk_size`` is not set (samples, all devices together)."""
+    if inputs.backend == "native":
+        from coexos_id.physics import backend
+        return NATIVE_CHUNK_PER_THREAD * backend.default_threads(1 << 30)
+    return len(devices) * (CPU_CHUNK if devices[0].platform == "cpu" else ACCELERATOR_CHUNK)

@@ -5,12 +5,19 @@ Layers (one module each)::
     config, schema, design  (TOML -> checked SweepConfig; the sample points)   pure Python, no JAX
     plan      (SweepInputs: simulator, base parameters, padded references; bytes per sample
                -> chunk size, refusing what cannot fit)                         before any compile
-    execute   (jit(shard_map(vmap_samples(vmap_experiments(rollout -> metrics)))))
+    execute   (run.backend = "mjx": jit(shard_map(vmap_samples(vmap_experiments(rollout -> metrics)))))
+    native    (run.backend = "native": samples x experiments as lanes of mujoco.rollout -> metrics)
     files     (the sweep directory: manifest, parts, results table, trajectories; digests)
     run       (run_sweep: chunks -> Parquet parts -> one table; resume)
 
+**Backends.**  ``run.backend`` picks the engine: ``"native"`` (the C plugin under C MuJoCo, all
+cores, nothing to compile), ``"mjx"`` (the compiled JAX program, sharded over the devices) or
+``"auto"`` (native when JAX computes on the CPU).  Both write the same files; their numbers agree
+to rounding (``tests/test_sweep.py``), so a sweep resumes only on the backend it started with.
+
 **Pipelining.**  The next chunk is dispatched before the previous one's results are written, so
-the host's I/O overlaps the device's work (``execute`` has how a chunk runs on the devices).
+the host's I/O overlaps the device's work (``execute`` has how a chunk runs on the devices, ``native``
+on the host's threads).
 
 **Resume.**  A killed sweep leaves only whole part files (a rename is atomic), so
 ``--resume`` recomputes exactly the chunks without one; the chunk size comes
@@ -46,8 +53,9 @@ import numpy as np
 from coexos_id.sweep import files
 from coexos_id.sweep.config import SweepConfig, SweepConfigError, load_config
 from coexos_id.sweep.design import design
-from coexos_id.sweep.execute import Executor, ProgramTooLarge, make_executor, to_host
+from coexos_id.sweep.execute import Executor, ProgramTooLarge, make_executor
 from coexos_id.sweep.files import CONFIG_COPY, MANIFEST, PARTS, RESULTS
+from coexos_id.sweep.native import NativeExecutor, make_native_executor
 from coexos_id.sweep.plan import (
     Plan,
     SweepInputs,
@@ -116,7 +124,8 @@ def run_sweep(cfg: SweepConfig, out: str | Path, *, mode: str = "new", devices=N
 
     ``mode``: ``"new"`` refuses a directory holding a sweep, ``"overwrite"`` deletes
     that sweep's files first, ``"resume"`` continues it (or starts one if there is
-    none).  ``devices``: the devices to shard over (default ``jax.devices()``).
+    none).  ``devices``: the devices to shard over (default ``jax.devices()``; the
+    ``mjx`` backend only: the native one runs on the host's threads).
     ``chunk_size`` overrides ``run.chunk_size`` for a new sweep.  ``progress``:
     force the bar on/off (default: on a terminal).  ``on_chunk(k)`` is called
     after chunk ``k``'s files are in place.
@@ -136,24 +145,22 @@ def run_sweep(cfg: SweepConfig, out: str | Path, *, mode: str = "new", devices=N
     values = design(cfg)
     inputs = build_inputs(cfg)
     inputs_d = inputs_digest(inputs)
-    if manifest is not None and manifest.get("inputs") != inputs_d:
-        raise SweepConfigError(
-            f"{out}: --resume: the base parameters ({cfg.base_params or 'defaults'}) or the simulation inputs "
-            f"changed since this sweep started; restore them or start again with --overwrite")
+    if manifest is not None:
+        _check_resumed_inputs(cfg, out, manifest, inputs, inputs_d)
     key = ("chunk size (from the manifest)" if manifest is not None else
            "--chunk-size" if chunk_size is not None else "run.chunk_size")
     pl, ex = _compile(inputs, len(values), devices, chunk_size, key)
     if writer:
-        _prepare(out, cfg, pl, devices, digest, inputs_d, new=manifest is None)
+        _prepare(out, cfg, pl, ex, digest, inputs_d, new=manifest is None)
     todo, skipped = _todo(out, cfg, pl, values, digest, writer)
     traj = (files.open_trajectories(out, cfg, inputs, pl, create=manifest is None)
             if cfg.trajectories and writer else None)
     prog = Progress(len(values), sum(len(pl.chunk_rows(k)) for k in skipped), inputs.steps_per_sample,
                     pl.n_chunks, stream=stream, bar=progress)
-    finish = _Finisher(out, cfg, values, digest, writer, traj, prog, on_chunk)
+    finish = _Finisher(out, cfg, values, digest, writer, traj, prog, on_chunk, ex.fetch)
     seconds = _run_chunks(ex, pl, todo, values, finish, prog)
     if writer:
-        files.consolidate(out, cfg, pl, digest)
+        files.consolidate(out, cfg, pl, digest, inputs.backend)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
         multihost_utils.sync_global_devices("coexos-id sweep done")
@@ -196,6 +203,20 @@ def _resumed_manifest(cfg: SweepConfig, out: Path, digest: str) -> dict:
     return manifest
 
 
+def _check_resumed_inputs(cfg: SweepConfig, out: Path, manifest: dict, inputs: SweepInputs, inputs_d: str) -> None:
+    """A resumed sweep must keep its numeric inputs and its engine (their numbers agree only to rounding)."""
+    if manifest.get("inputs") != inputs_d:
+        raise SweepConfigError(
+            f"{out}: --resume: the base parameters ({cfg.base_params or 'defaults'}) or the simulation inputs "
+            f"changed since this sweep started; restore them or start again with --overwrite")
+    started = manifest.get("backend", "mjx")
+    if started != inputs.backend:
+        raise SweepConfigError(
+            f"{cfg.source}: [run] backend: this sweep ({out}) was started on the {started} backend and "
+            f"{cfg.run.backend!r} gives {inputs.backend} here; set backend = \"{started}\" to resume it "
+            f"or start again with --overwrite")
+
+
 def _finished(out: Path, manifest: dict, n_devices: int, writer: bool) -> SweepResult | None:
     """The result of a resumed sweep whose table is already complete (its parts removed), else None."""
     if not (out / RESULTS).exists():
@@ -212,9 +233,18 @@ def _finished(out: Path, manifest: dict, n_devices: int, writer: bool) -> SweepR
     return SweepResult(out / RESULTS, (), tuple(range(pl.n_chunks)), pl, 0.0, None)
 
 
-def _compile(inputs: SweepInputs, n: int, devices, chunk_size: int | None, key: str) -> tuple[Plan, Executor]:
+def _compile(inputs: SweepInputs, n: int, devices, chunk_size: int | None,
+             key: str) -> tuple[Plan, Executor | NativeExecutor]:
     """Plan the chunks and compile their program; an "auto" chunk the compiled program finds too large
-    is sized again from the program's own memory figure (up to three tries)."""
+    is sized again from the program's own memory figure (up to three tries).  The native backend
+    compiles nothing."""
+    if inputs.backend == "native":
+        import jax
+        if jax.process_count() > 1:
+            raise SweepConfigError(f'{inputs.cfg.source}: [run] backend: the native engine runs on one host; '
+                                   f'use backend = "mjx" for a sweep over several processes')
+        pl = plan_chunks(inputs, n, devices, chunk_size, key=key)
+        return pl, make_native_executor(inputs, pl)
     fixed = chunk_size is not None or inputs.cfg.run.chunk_size is not None
     for attempt in range(3):
         pl = plan_chunks(inputs, n, devices, chunk_size, key=key)
@@ -227,7 +257,7 @@ def _compile(inputs: SweepInputs, n: int, devices, chunk_size: int | None, key: 
     raise AssertionError("unreachable")
 
 
-def _prepare(out: Path, cfg: SweepConfig, pl: Plan, devices, digest: str, inputs_d: str, new: bool) -> None:
+def _prepare(out: Path, cfg: SweepConfig, pl: Plan, ex, digest: str, inputs_d: str, new: bool) -> None:
     """The directory of the sweep: its config copy and manifest (a new sweep), ``parts/`` clean of temporaries."""
     import jax
     out.mkdir(parents=True, exist_ok=True)
@@ -239,7 +269,7 @@ def _prepare(out: Path, cfg: SweepConfig, pl: Plan, devices, digest: str, inputs
             "chunk_size": pl.chunk_size, "n_chunks": pl.n_chunks,
             "parameters": list(cfg.names), "experiments": list(cfg.labels), "config": cfg.source,
             "x64": cfg.run.x64, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "jax": jax.__version__,
-            "devices": [str(d) for d in devices]})
+            "backend": ex.inputs.backend, "devices": ex.devices_text()})
     (out / PARTS).mkdir(exist_ok=True)
     for p in (out / PARTS).glob(".*.tmp"):      # a write interrupted by a kill
         p.unlink()
@@ -269,9 +299,10 @@ class _Finisher:
     traj: object                 # zarr group or None
     prog: Progress
     on_chunk: Callable[[int], None] | None
+    fetch: Callable                # the executor's: its results -> NumPy on the host
 
     def __call__(self, k: int, rows: range, result) -> None:
-        host = to_host(result)
+        host = self.fetch(result)
         m = host[0][: len(rows)]
         if self.writer:
             if self.traj is not None:
@@ -285,7 +316,7 @@ class _Finisher:
             self.on_chunk(k)
 
 
-def _run_chunks(ex: Executor, pl: Plan, todo: list[int], values: np.ndarray, finish: _Finisher,
+def _run_chunks(ex: Executor | NativeExecutor, pl: Plan, todo: list[int], values: np.ndarray, finish: _Finisher,
                 prog: Progress) -> float:
     """Dispatch each chunk before the last one's results are written -> seconds taken."""
     t0 = time.perf_counter()
@@ -294,7 +325,8 @@ def _run_chunks(ex: Executor, pl: Plan, todo: list[int], values: np.ndarray, fin
         for k in todo:
             rows = pl.chunk_rows(k)
             v = values[rows.start:rows.stop]
-            v = np.concatenate([v, np.repeat(v[-1:], pl.padded_chunk - len(v), axis=0)])
+            if ex.pads:                                # one compiled shape for every chunk
+                v = np.concatenate([v, np.repeat(v[-1:], pl.padded_chunk - len(v), axis=0)])
             result = ex.dispatch(v)                    # asynchronous: runs while the last chunk is written
             if pending is not None:
                 finish(*pending)

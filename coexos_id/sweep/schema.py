@@ -14,6 +14,8 @@ from coexos_id.model import names
 DESIGNS = ("grid", "lhs", "sobol")
 METRIC_GROUPS = ("d_max", "loop_area", "torque", "cuff_force", "range")
 PHASES_HELP = "0 settle, 1 ramp, 2 hold, 3 elevation, 4 hold, 5 descent, 6 hold"
+# physics.backend.BACKENDS, spelled here so that checking a file imports no engine (a test holds them equal)
+BACKENDS = ("auto", "native", "mjx")
 
 
 class SweepConfigError(ValueError):
@@ -64,10 +66,11 @@ class SweepTable:
 
 @dataclasses.dataclass(frozen=True)
 class RunSettings:
-    """``[run]``: execution only, never the results."""
+    """``[run]``: execution only, never the results (the backend's only to rounding)."""
+    backend: str = _field("auto", choices=BACKENDS)              # auto: native when JAX computes on the CPU
     x64: bool = False
     chunk_size: int | None = _field(None, parse=_chunk_size)     # None = auto
-    max_chunk_size: int | None = _field(None, min=1)              # None: 4096 per accelerator, 64 per CPU device
+    max_chunk_size: int | None = _field(None, min=1)   # None: 4096 per accelerator, 64 per CPU device, native 16/thread
     memory_fraction: float = _field(0.6, gt=0.0, max=0.95)
     memory_limit_gb: float | None = _field(None, gt=0.0)
 

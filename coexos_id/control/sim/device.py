@@ -1,5 +1,5 @@
 """The simulated device: the emulated drives, the draw-wire module and the e-stop node on one
-python-can bus, in front of a plant (``plant.Plant``: C MuJoCo; ``plant.LightPlant``: a timing load).
+python-can bus, in front of a plant (``plant.Plant``: the native engine; ``plant.LightPlant``: a timing load).
 
 Timing
     The plant advances on SYNC: each SYNC latches the RPDOs received before it, samples the
@@ -31,6 +31,7 @@ from coexos_id.control.sim.drives import (
     EMCY_TEMPERATURE,
     SimDrawWire,
     SimDrive,
+    sample_all,
 )
 from coexos_id.control.sim.faults import MASTER_SIDE, FaultyBus, SyncClock
 from coexos_id.model import names
@@ -49,11 +50,11 @@ class SimDevice:
         self.profile = profile
         self.sync_time = sync_time
         self.period = profile.bus.period_s
-        self.n_sub = int(round(self.period / plant.sim.dt))
+        self.n_sub = int(round(self.period / plant.dt))
         self.metrics = getattr(plant, "metrics", False)
-        if self.n_sub < 1 or abs(self.n_sub * plant.sim.dt - self.period) > 1e-9:
+        if self.n_sub < 1 or abs(self.n_sub * plant.dt - self.period) > 1e-9:
             raise ValueError(f"SYNC period {self.period * 1e3:g} ms must be a multiple of the plant step "
-                             f"{plant.sim.dt * 1e3:g} ms (use sync_hz = 1000, 500, 250, ...)")
+                             f"{plant.dt * 1e3:g} ms (use sync_hz = 1000, 500, 250, ...)")
         self.plant = plant
         self.faults = [f for f in faults if f.kind not in MASTER_SIDE]
         self.clock = SyncClock(self.period)
@@ -78,7 +79,7 @@ class SimDevice:
         self.estop_period_s = estop_period_s
         self.errors: list[str] = []
         self.history: dict[str, list] = {k: [] for k in ("t_s", "q", "w", "torque", "sensor", "state", "tissue",
-                                                         "interaction", "d", "phi_h")}
+                                                         "d", "phi_h") + (("interaction",) if self.metrics else ())}
         self._stop = threading.Event()
         self._watch = threading.Thread(target=self._watch_master, name="sim-master-watchdog", daemon=True)
         self.enabled_at: float | None = None
@@ -141,8 +142,8 @@ class SimDevice:
             return
         if us <= 0:
             return
-        n = int(round(us * 1e-6 / self.plant.sim.dt))
-        if n < 1 or abs(n * self.plant.sim.dt - us * 1e-6) > 1e-9:
+        n = int(round(us * 1e-6 / self.plant.dt))
+        if n < 1 or abs(n * self.plant.dt - us * 1e-6) > 1e-9:
             self.errors.append(f"communication cycle period {us} us is not a multiple of the plant step")
             return
         self.period, self.n_sub = us * 1e-6, n
@@ -154,11 +155,7 @@ class SimDevice:
 
     def _check_master(self, age_s: float, scale: float = 1.0) -> None:
         for d in self.drives:
-            try:
-                raw = d.node.sdo[cia402.CONSUMER_HEARTBEAT][1].raw
-            except Exception:
-                continue
-            timeout_ms = raw & 0xFFFF
+            timeout_ms = d.consumer_timeout_ms           # 0x1016:1, kept by the drive on every write
             if timeout_ms and age_s > scale * timeout_ms * 1e-3 and d.state not in (
                     cia402.FAULT, cia402.SWITCH_ON_DISABLED):
                 d.fault(EMCY_HEARTBEAT)
@@ -231,11 +228,14 @@ class SimDevice:
             plant.participant.start(plant.steps)      # the participant moves once the device's soft start is done
             self.task_started_at = t
         q, w, tau_s = plant.q, plant.w, plant.sensor_reading()
-        for i, d in enumerate(self.drives):
-            d.sample(q[i], w[i], tau_s[i])
-            d.transmit(self.network)
+        sample_all(self.drives, q, w, tau_s)
+        frames = [f for d in self.drives for f in d.tpdo_frames()]
         if self.draw is not None:
-            self.draw.transmit(self.network, plant.d_m)
+            frames += self.draw.tpdo_frames(plant.d_m)
+        with self.network.send_lock:              # the TPDOs in one go, then the GIL to the bus's reader
+            self.bus.send_many([can.Message(arbitration_id=cid, data=data, is_extended_id=False)
+                                for cid, data in frames])
+        time.sleep(0)                             # (real time: the socketcand hub's thread sends them now)
         torque = np.array([d.torque_nm() for d in self.drives])
         plant.set_brakes([d.braked() for d in self.drives])
         plant.advance(torque, self.n_sub)
@@ -247,7 +247,8 @@ class SimDevice:
         h["sensor"].append(tau_s)
         h["state"].append([d.statusword() for d in self.drives])
         h["tissue"].append(plant.tissue_force.copy())
-        h["interaction"].append(plant.interaction.copy())
+        if self.metrics:
+            h["interaction"].append(plant.interaction.copy())
         h["d"].append(plant.d_m)
         h["phi_h"].append(plant.humeral_elevation())
 

@@ -72,6 +72,10 @@ class SimDrive:
         self.torque_pm = 0
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
+        try:                                      # 0x1016:1 as the EDS has it, then as the master writes it
+            self.consumer_timeout_ms = int(self.node.sdo[cia402.CONSUMER_HEARTBEAT][1].raw) & 0xFFFF
+        except (KeyError, canopen.SdoAbortedError):
+            self.consumer_timeout_ms = 0
 
     @property
     def rated_nm(self) -> float:
@@ -95,6 +99,8 @@ class SimDrive:
             self.apply_controlword(int.from_bytes(data, "little"))
         elif index == cia402.MAX_TORQUE:
             self.max_torque_pm = int.from_bytes(data, "little")
+        elif index == cia402.CONSUMER_HEARTBEAT and subindex == 1:
+            self.consumer_timeout_ms = int.from_bytes(data, "little") & 0xFFFF
         elif index == cia402.MOTOR_RATED_TORQUE:
             raise canopen.SdoAbortedError(0x06010002)            # read only on this drive
 
@@ -149,18 +155,27 @@ class SimDrive:
     def braked(self) -> bool:
         return self.state != cia402.ENABLED
 
-    def sample(self, q, w, tau_sensor) -> None:
-        j = self.joint
-        self.position = int(cia402.rad_to_counts(q + self.spike_rad, j.encoder_counts_per_rev, j.direction, j.zero_offset_counts))
-        self.velocity = int(cia402.rad_s_to_counts_s(w, j.encoder_counts_per_rev, j.direction))
-        self.torque_pm = int(cia402.torque_to_permille(tau_sensor, self.rated_nm))
-        self.spike_rad = 0.0
-
-    def transmit(self, network) -> None:
+    def tpdo_frames(self) -> list[tuple[int, bytes]]:
+        """``[(COB-ID, data)]`` of the drive's TPDOs for this SYNC (none unless it is OPERATIONAL)."""
         if self.silent or not self.ready or self.node.nmt.state != "OPERATIONAL":
-            return
-        network.send_message(0x180 + self.node.id, cia402.TPDO1.pack(self.statusword(), self.torque_pm))
-        network.send_message(0x280 + self.node.id, cia402.TPDO2.pack(self.position, self.velocity))
+            return []
+        return [(0x180 + self.node.id, cia402.TPDO1.pack(self.statusword(), self.torque_pm)),
+                (0x280 + self.node.id, cia402.TPDO2.pack(self.position, self.velocity))]
+
+
+def sample_all(drives: list[SimDrive], q, w, tau_sensor) -> None:
+    """Latch every drive's feedback (position, velocity, torque sensor; an injected encoder spike
+    once) in the units of its TPDOs: one pass of the unit conversions for all drives (the SYNC
+    handler's path to the TPDOs)."""
+    cpr = np.array([d.joint.encoder_counts_per_rev for d in drives], float)
+    dirn = np.array([d.joint.direction for d in drives], float)
+    zero = np.array([d.joint.zero_offset_counts for d in drives], float)
+    spike = np.array([d.spike_rad for d in drives])
+    pos = cia402.rad_to_counts(np.asarray(q, float) + spike, cpr, dirn, zero).tolist()
+    vel = cia402.rad_s_to_counts_s(w, cpr, dirn).tolist()
+    tq = cia402.torque_to_permille(tau_sensor, [d.rated_nm for d in drives]).tolist()
+    for d, p, v, t in zip(drives, pos, vel, tq):
+        d.position, d.velocity, d.torque_pm, d.spike_rad = p, v, t, 0.0
 
 
 class SimDrawWire:
@@ -182,8 +197,9 @@ class SimDrawWire:
         except (ValueError, KeyError):
             self.ready = False
 
-    def transmit(self, network, d_m) -> None:
+    def tpdo_frames(self, d_m) -> list[tuple[int, bytes]]:
+        """``[(COB-ID, data)]`` of the module's TPDO with the lengths ``d_m`` [m] (none unless OPERATIONAL)."""
         if not self.ready or self.node.nmt.state != "OPERATIONAL":
-            return
+            return []
         counts = np.clip(np.rint(np.asarray(d_m[:3]) / self.dw.m_per_count), -32768, 32767).astype(int)
-        network.send_message(0x180 + self.node.id, cia402.DRAW_WIRE.pack(*counts))
+        return [(0x180 + self.node.id, cia402.DRAW_WIRE.pack(*counts))]

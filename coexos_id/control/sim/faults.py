@@ -108,6 +108,7 @@ class FaultyBus(can.BusABC):
                  seed: int = 0):
         self.inner = inner
         self.faults = list(faults)
+        self._kinds = frozenset(f.kind for f in self.faults)     # per frame: most kinds never occur
         self.clock = clock or SyncClock(1e-3)
         self.count_sync = count_sync
         self.rng = random.Random(seed)
@@ -122,6 +123,8 @@ class FaultyBus(can.BusABC):
         super().__init__(channel=getattr(inner, "channel", None))
 
     def _active(self, kind: str):
+        if kind not in self._kinds:
+            return None
         t = self.clock.t_s
         for f in self.faults:
             if f.kind == kind and f.active(t):
@@ -135,19 +138,35 @@ class FaultyBus(can.BusABC):
             return True
         return False
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+    def _admit(self, msg: can.Message) -> bool:
+        """Whether ``msg`` goes out now (else it is lost or delayed); raises when the bus is off."""
         if self._active("bus_off") is not None:
             raise can.CanOperationError("bus off (injected): the CAN controller refuses to transmit")
         if self.count_sync and msg.arbitration_id == cia402.SYNC_COB_ID:
             self.clock.count += 1
         if self._lose():
-            return
+            return False
         f = self._active("delay")
         if f is not None:
             self.delayed += 1
             self._schedule(time.perf_counter() + f.value, copy.copy(msg))
-            return
-        self.inner.send(msg, timeout)
+            return False
+        return True
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._admit(msg):
+            self.inner.send(msg, timeout)
+
+    def send_many(self, msgs: list[can.Message]) -> None:
+        """Frames in order, each lost, delayed or sent as :meth:`send` would; the inner bus's
+        ``send_many`` for the rest, where it has one."""
+        out = [msg for msg in msgs if self._admit(msg)]
+        many = getattr(self.inner, "send_many", None)
+        if many is not None:
+            many(out)
+        else:
+            for msg in out:
+                self.inner.send(msg)
 
     def _schedule(self, when: float, msg) -> None:
         with self._cv:

@@ -15,7 +15,7 @@ writes the torque sensors and tissue forces into ``sensordata``; so a plain ``mu
 * :func:`write_native_params` is the one function that writes a parameter set, condition and
   simulation config into such a model, in place and without recompiling (the MJCF-level fields of
   :func:`coexos_id.model.build.field_updates` plus the numeric block).
-* :func:`rollout` is the counterpart of ``reference.rollout_c`` / ``Simulator.rollout``;
+* :func:`rollout` is the counterpart of ``Simulator.rollout``;
   :func:`rollout_batch` runs many (model, trial) lanes on threads through ``mujoco.rollout``.
 
 Thread safety: the plugin never writes the model (the implicit friction slope goes onto the
@@ -101,6 +101,9 @@ def native_spec(side: str = "right", base: mujoco.MjSpec | None = None) -> mujoc
     load()
     spec = model_lib.load_spec(side) if base is None else base
     spec.activate_plugin(PLUGIN_NAME)         # as MJCF <extension><plugin plugin=...>
+    # A diverged step stays NaN (as in MJX) instead of MuJoCo's silent reset to qpos0, so sweeps and
+    # fits see the divergence.
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
     plugin = spec.add_plugin(name=INSTANCE_NAME, plugin_name=PLUGIN_NAME)  # as MJCF <instance>
     spec.add_numeric(name=PARAMS_FIELD, data=np.zeros(_size(param_layout())))
     spec.add_numeric(name=LAYOUT_FIELD, data=np.zeros(_size(model_layout())))
@@ -264,12 +267,12 @@ def trajectory_from(m, state0, states, sensordata, q_ref, substeps: int):
     s = before[idx]
     sens = sensordata[idx]
     torque, tissue = sensor_slices(m)
-    return Trajectory(np.arange(n_log) * dt * substeps, s[:, sl["qpos"]], s[:, sl["qvel"]],
+    return Trajectory(np.arange(n_log) * (dt * substeps), s[:, sl["qpos"]], s[:, sl["qvel"]],
                       np.asarray(q_ref, float)[idx], sens[:, torque], sens[:, tissue].reshape(n_log, 2, 3))
 
 
 def rollout(sim, p: Params, cond: Condition, q_ref, qd_ref, cfg: SimConfig, m: mujoco.MjModel | None = None):
-    """Native counterpart of ``reference.rollout_c`` / ``Simulator.rollout`` (same sampling, NumPy)."""
+    """Native counterpart of ``Simulator.rollout`` (same sampling, NumPy)."""
     q_ref, qd_ref = np.asarray(q_ref, float), np.asarray(qd_ref, float)
     n = q_ref.shape[0] // sim.substeps * sim.substeps
     q_ref, qd_ref = q_ref[:n], qd_ref[:n]

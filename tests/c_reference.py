@@ -1,9 +1,11 @@
-"""C-MuJoCo reference simulation: the same step as ``sim.Simulator.step``, run by ``mj_step1``/``mj_step2``.
+"""The tests' oracle for the native engine: C MuJoCo stepped by ``mj_step1``/``mj_step2`` with the forces
+of the JAX force law (``physics.forces.generalized_forces``, jitted once, called with NumPy arrays) put
+in between from Python -- the same step as ``sim.Simulator.step`` in C MuJoCo.
 
-Used to check MJX against C MuJoCo (the parity test), as the plant of the
-simulated device, and wherever a single fast CPU rollout is wanted.  The
-forces come from the very same ``physics.generalized_forces`` (jitted once,
-called with NumPy arrays), so a disagreement can only come from MuJoCo vs MJX.
+Was ``coexos_id/physics/reference.py`` (the simulated device's plant, 300-900 steps/s); the package now
+runs the same physics as the C plugin (``physics/native``).  Here it separates the plugin's physics from
+MJX's own numerics: native and this oracle agree to ~1e-13 over whole trials (``test_native.py``), MJX
+and C MuJoCo to ~1e-6 (``test_parity.py``).
 """
 
 from __future__ import annotations

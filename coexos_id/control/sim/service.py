@@ -1,0 +1,128 @@
+"""The simulated device as a service: built for a task, served in real time in a process of its own
+(``coexos-id sim-device``), and started and stopped by a controlled session (``control --sim``).
+
+Real time (``control --sim``): the device runs in a child process behind a socketcand server on
+loopback (:mod:`.hub`); the controller opens :class:`hub.SocketcandClient` on it.  Two processes,
+two GILs: the emulated drives and the plant never hold up the control loop's thread, and on two
+cores each process has one.  Lock-step (``--lockstep``) and the light stand-in plant keep the
+device in the session's process on a virtual bus (``session``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import threading
+import time
+
+from coexos_id.control import realtime
+from coexos_id.control.bus import MasterError
+from coexos_id.control.profile import DeviceProfile
+
+
+def start_pose(spec):
+    """The task's first reference pose (5,) [rad]."""
+    from coexos_id.experiments import protocol
+    return protocol.reference(spec, 0.01)[0][0]
+
+
+def build_sim_device(profile: DeviceProfile, bus, p, spec, *, side="right", sex="male", participant="relaxed",
+                     effort=1.0, faults=(), seed=0, metrics=False, sync_time=False, plant="mujoco"):
+    """The simulated device (plant + drives) on ``bus`` for parameters ``p`` and task ``spec``.
+
+    ``plant="light"``: the cheap stand-in plant (timing the controller, no physics).  ``metrics``:
+    record the tissue's load on the drives every SYNC (``SimDevice.arrays()["interaction"]``)."""
+    from coexos_id.control.sim.device import SimDevice
+    from coexos_id.control.sim.plant import LightPlant, Plant
+    if plant == "light":
+        return SimDevice(profile, bus, LightPlant(start_pose(spec), seed=seed), faults=faults, seed=seed,
+                         sync_time=sync_time)
+    from coexos_id import jaxsetup
+    jaxsetup.configure(x64=True)                 # the parameters in float64 (the plant steps in NumPy/C)
+    plant = Plant(p, spec.condition(), spec, participant=participant, effort=effort, side=side, sex=sex, seed=seed,
+                  metrics=metrics)
+    return SimDevice(profile, bus, plant, faults=faults, seed=seed, sync_time=sync_time)
+
+
+def spawn_sim_device(profile: DeviceProfile, spec, *, params_path=None, participant="relaxed", effort=1.0,
+                     faults=(), side="right", sex="male", seed=0, plant="mujoco", rt_priority: int | None = None,
+                     timeout_s: float = 180.0):
+    """Start ``coexos-id sim-device`` in a child process on a free loopback port; returns
+    ``(process, port, channel)`` once it listens.  ``params_path``: the plant's parameters."""
+    import subprocess
+    channel = "coexos-sim"
+    cmd = [sys.executable, "-m", "coexos_id.cli", "sim-device", "--port", "0", "--channel", channel,
+           "--profile", str(profile.path), "--sync-hz", repr(profile.bus.sync_hz),
+           "--spec-json", json.dumps(dataclasses.asdict(spec)), "--participant", participant,
+           "--effort", repr(effort), "--side", side, "--sex", sex, "--seed", str(seed), "--plant", plant]
+    if params_path:
+        cmd += ["--params", str(params_path)]
+    if rt_priority:
+        cmd += ["--rt-priority", str(rt_priority)]
+    for f in faults:
+        if f.kind not in ("bus_off",):
+            cmd += ["--fault", f.text]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
+    t_end = time.time() + timeout_s
+    while time.time() < t_end:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if line.startswith("listening "):
+            port = int(line.split()[1].rsplit(":", 1)[1])
+            return proc, port, channel
+    stop_child(proc)
+    raise MasterError(f"the simulated device did not start (exit code {proc.poll()}); run `coexos-id sim-device` "
+                      f"alone to see why")
+
+
+def stop_child(proc) -> None:
+    """End the simulated device we started (closing its stdin asks it to stop; then terminate)."""
+    try:
+        if proc.stdin:
+            proc.stdin.close()
+        proc.wait(timeout=5)
+    except Exception:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except Exception:
+            proc.kill()
+
+
+def serve_sim_device(profile: DeviceProfile, p, spec, *, port: int = 29536, channel: str = "coexos-sim",
+                     participant="relaxed", effort=1.0, faults=(), side="right", sex="male", seed=0,
+                     duration_s: float | None = None, stop_on_stdin_eof: bool = False, out=sys.stdout,
+                     plant: str = "mujoco", rt_priority: int | None = None):
+    """Run the simulated device in real time behind a socketcand server on 127.0.0.1:``port``
+    until ``duration_s``, Ctrl-C, or (``stop_on_stdin_eof``) the parent closing our stdin.
+    ``rt_priority``: ``SCHED_FIFO`` for the device's threads (:func:`realtime.set_fifo_priority`)."""
+    from coexos_id.control.sim.hub import SocketcandHub
+    from coexos_id.control.sim.vbus import QuickVirtualBus
+    realtime.configure_threads()
+    device = build_sim_device(profile, QuickVirtualBus(channel), p, spec, side=side, sex=sex,
+                              participant=participant, effort=effort, faults=faults, seed=seed, sync_time=False,
+                              metrics=False, plant=plant)
+    if rt_priority:
+        realtime.set_fifo_priority(rt_priority)  # before the hub's and the device's threads start
+    hub = SocketcandHub(channel, port)
+    realtime.freeze_heap()
+    device.start()
+    print(f"listening 127.0.0.1:{hub.port} channel {channel} (python-can interface socketcand)", file=out, flush=True)
+    done = threading.Event()
+    if stop_on_stdin_eof:
+        def watch():
+            try:
+                sys.stdin.read()
+            finally:
+                done.set()
+        threading.Thread(target=watch, daemon=True).start()
+    try:
+        done.wait(duration_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        device.stop()
+        hub.close()
+    return device
