@@ -266,7 +266,8 @@ def test_adapting_participant_holds_the_task_axis_and_yields_off_it():
     ``adapting`` (paper §5: participants adjust their posture to reduce constraint forces) as stiff
     about the task's elevation axis and ``k_off_task`` about the others (gravity off: the couple is
     the PD alone)."""
-    from coexos_id.control.sim.participant import Participant, strapping_qpos
+    from coexos_id.control.sim.participant import Participant
+    from coexos_id.model import pose
     spec = protocol.experiment("IV", speed_deg_s=60.0, settle_s=0.2, hold_s=0.3)
     m = copy.copy(model.base_model("right"))            # its gravity is switched off below
     parts = {kind: Participant(kind, m, spec) for kind in ("active", "adapting")}
@@ -287,7 +288,7 @@ def test_adapting_participant_holds_the_task_axis_and_yields_off_it():
             rot = np.empty(9)
             mujoco.mju_axisAngle2Quat(quat := np.empty(4), axis, -delta)
             mujoco.mju_quat2Mat(rot, quat)
-            d.qpos[:] = strapping_qpos(m, q_ref[k])
+            d.qpos[:] = pose.strapping_qpos(pose.strapping_source(m), q_ref[k])
             mujoco.mj_kinematics(m, d)
             R_parent = d.xmat[m.body_parentid[hum]].reshape(3, 3)
             R_q = R_parent.T @ rot.reshape(3, 3) @ R_des              # humerus rotated by -delta about axis

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from coexos_id.control.sim.participant import strapping_qpos
+from coexos_id.model import pose
 from coexos_id.control.sim.plant import Plant
 from coexos_id.experiments import protocol
 from coexos_id.model import build as model_lib
@@ -151,13 +151,31 @@ def test_interaction_torque_is_the_tissue_force_on_the_drives(recorded, default_
 
 @pytest.mark.parametrize("side", ("right", "left"))
 def test_strapping_pose_equals_the_simulators(side):
+    """The plant's NumPy strapping pose = the MJX simulator's traced one = MuJoCo's own quaternion
+    algebra (``mju_axisAngle2Quat``, ``mju_mulQuat``) for the shoulder."""
+    import mujoco
+
     from coexos_id.physics.sim import Simulator
     rng = np.random.default_rng(3)
     sim = Simulator(side, "male", substeps=1)
+    src = pose.strapping_source(sim.mj)
     for _ in range(5):
         q = rng.uniform(-1.5, 1.5, 5)
-        np.testing.assert_allclose(strapping_qpos(sim.mj, q, side), np.asarray(sim.initial_qpos(jnp.asarray(q))),
-                                   atol=1e-15)
+        qpos = pose.strapping_qpos(src, q, side)
+        np.testing.assert_allclose(qpos, np.asarray(sim.initial_qpos(jnp.asarray(q))), atol=1e-15)
+        parts = []
+        for axis, angle in (([0, 0, 1], q[0]), ([0, -1, 0], q[1]), ([0, 0, -1], q[2])):
+            quat = np.zeros(4)
+            mujoco.mju_axisAngle2Quat(quat, np.array(axis, float), angle)
+            parts.append(quat)
+        ab, abc = np.zeros(4), np.zeros(4)
+        mujoco.mju_mulQuat(ab, parts[0], parts[1])
+        mujoco.mju_mulQuat(abc, ab, parts[2])
+        if side == "left":
+            abc *= [1.0, 1.0, -1.0, -1.0]
+        sh = sim.idx.shoulder_qpos
+        np.testing.assert_allclose(qpos[sh:sh + 4], abc, atol=1e-15)
+        np.testing.assert_array_equal(qpos[list(sim.idx.active_qpos)], q)
 
 
 def test_plant_step_calls_no_jax(default_params):

@@ -6,10 +6,8 @@ to a temporary ``JUPYTER_PATH``, so a user's own ``python3`` kernel cannot be pi
 ``COEXOS_NOTEBOOK_SIZE=small``. A cell that raises fails its test with the cell's error. Each
 notebook writes its key numbers to a JSON file that the tests check.
 
-The notebooks run in subprocesses, two at a time: the two that compile MJX programs (02: the fit's
-rollout and its JVP, 03: the sweep's program -- the same one ``test_sweep.py`` compiles, so they
-share one entry of the persistent cache) start first, in parallel, so the compiles overlap on a
-2-core machine.
+The notebooks run in subprocesses, two at a time (02's fit and 03's sweep first: on a CPU both run
+on the native engine, nothing compiles, and they are the longest).
 """
 
 from __future__ import annotations

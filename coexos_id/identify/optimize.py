@@ -53,7 +53,8 @@ class LMOptions:
 
     Each iteration tries ``lm_step(J, r, lam)``, raising lambda x4 until the cost falls (``tries``
     times at most, and only while the linear model of the step predicts a fall of at least
-    ``tolerance`` of the cost), and lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0
+    ``tolerance`` of the cost; a step within 1 % of the one just refused is not evaluated again), and
+    lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0
     scales a step down so that its largest entry among the first ``clipped`` (None: all) is at most
     that (a trust region in unconstrained units).  Stops when the undamped Gauss-Newton step
     predicts a fall below ``tolerance`` of the cost (:func:`predicted_fall`), no step lowers the cost,
@@ -190,14 +191,19 @@ def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, 
     (``st.J``, ``st.n_fd``, ``st.lam`` are updated in place).
     """
     for attempt in range(2):
+        refused = None
         for _ in range(options.tries):
             du = options.clip(lm_step(st.J, st.r, st.lam))
             if cost - 0.5 * float(np.sum((st.r + st.J @ du) ** 2)) < options.tolerance * cost:
                 break       # even the linear model gains less than the tolerance: larger lambdas gain less
+            if refused is not None and np.max(np.abs(du - refused)) < 1e-2 * np.max(np.abs(refused)):
+                st.lam *= LAMBDA_UP     # the same step as the one just refused (``max_step`` still binds)
+                continue
             r_new = evaluate(st.u + du, False)[0]
             cost_new = cost_of(r_new)
             if cost_new < cost:
                 return du, r_new, cost_new
+            refused = du
             st.lam *= LAMBDA_UP     # a fixed factor: on a rough cost the step that helps lies between
         if guard is None or attempt == 1:
             return None

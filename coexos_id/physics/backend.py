@@ -2,7 +2,9 @@
 
 * ``native`` (:mod:`coexos_id.physics.native`): the whole physics inside ``mj_step``, trials run by
   ``mujoco.rollout`` on all cores, parameters written into pooled model copies (no recompile).
-  The default on a CPU: about 100x MJX's steps per second there, and nothing to compile.
+  The default on a CPU: a single trial runs about 100x faster than on MJX there (batch 1), a
+  batched sweep about as fast per step as MJX's vmapped program, and nothing compiles (MJX: a minute
+  per program).
 * ``mjx`` (:class:`coexos_id.physics.sim.Simulator`): differentiable and batched by JAX; the
   engine for GPUs and for exact forward-mode Jacobians.
 

@@ -26,7 +26,7 @@ import numpy as np
 from mujoco import mjx
 
 from coexos_id.model import build as model_lib
-from coexos_id.model import names
+from coexos_id.model import names, pose
 from coexos_id.model.params import HYSTERESIS_THRESHOLDS_M, Params
 from coexos_id.physics.forces import (
     Condition,
@@ -51,18 +51,6 @@ class Trajectory:
     q_ref: jax.Array               # (T, 5)
     torque_sensor_nm: jax.Array    # (T, 5) output-side torque sensors of R1-R5
     tissue_force_n: jax.Array      # (T, 2, 3) tissue force on the arm per cuff, cuff frame (radial x, y; axial z)
-
-
-def quat_axis_angle(axis, angle, xp=jnp):
-    axis = xp.asarray(axis, dtype=angle.dtype)
-    return xp.concatenate([xp.cos(angle / 2)[None], axis * xp.sin(angle / 2)])
-
-
-def quat_mul(a, b, xp=jnp):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return xp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
 def _ancestor_dofs(m: mujoco.MjModel) -> list[np.ndarray]:
@@ -121,31 +109,15 @@ class Simulator:
         self.log_dt = self.dt * substeps
         self._site_body = np.asarray(self.mj.site_bodyid)
         self._ancestor_dofs = _ancestor_dofs(self.mj)
+        self._strapping_source = pose.strapping_source(self.mj)
 
     # -- state -------------------------------------------------------------
     def initial_qpos(self, q_ref0, xp=jnp) -> jax.Array:
-        """Strapping pose: exo at the reference, arm aligned with it, passive joints at zero.
+        """Strapping pose (``model.pose``): exo at the reference, arm aligned with it, passive joints at zero.
 
         ``xp``: ``jax.numpy`` (traceable) or ``numpy`` (the native engine's rollouts: no JAX call).
         """
-        q_ref0 = xp.asarray(q_ref0)
-        r1, r2, r3, r4, r5 = q_ref0
-        quat = quat_mul(quat_mul(quat_axis_angle([0, 0, 1], r1, xp), quat_axis_angle([0, -1, 0], r2, xp), xp),
-                        quat_axis_angle([0, 0, -1], r3, xp), xp)
-        if self.side == "left":   # mirrored axial vectors, see model.mirror_spec
-            quat = quat * xp.asarray([1.0, 1.0, -1.0, -1.0], dtype=quat.dtype)
-        values = xp.concatenate([xp.zeros(1, q_ref0.dtype), q_ref0, quat, q_ref0[3:5]])
-        return values[self._strapping_source]
-
-    @property
-    def _strapping_source(self) -> np.ndarray:
-        """For each qpos entry, where :meth:`initial_qpos` takes it from in ``[0, q_ref0 (5), shoulder
-        quaternion (4), R4, R5]`` (0: zero): a gather, the same in NumPy and JAX."""
-        src = np.zeros(self.mj.nq, dtype=int)
-        src[list(self.idx.active_qpos)] = np.arange(1, 6)
-        src[self.idx.shoulder_qpos:self.idx.shoulder_qpos + 4] = np.arange(6, 10)
-        src[self.idx.elbow_qpos], src[self.idx.pronation_qpos] = 10, 11
-        return src
+        return pose.strapping_qpos(self._strapping_source, q_ref0, self.side, xp)
 
     # -- one step ------------------------------------------------------------
     def _site_jacobian(self, d: mjx.Data, site: int):

@@ -1,9 +1,7 @@
-"""The simulated participant: the strapping pose of the arm and the muscles of a healthy volunteer.
+"""The simulated participant: the muscles of a healthy volunteer.
 
-Strapping pose
-    :func:`strapping_qpos` is the pose a trial starts from (``physics.sim.Simulator.initial_qpos``,
-    in NumPy): the exoskeleton at the reference, the arm aligned with it (shoulder quaternion
-    ``Rz(R1) R-y(R2) R-z(R3)``, elbow = R4, pronation = R5), every passive joint at zero.
+The strapping pose a trial starts from is ``model.pose`` (one definition for MJX, the native
+engine and the plant).
 
 Participant
     ``relaxed`` (no muscle torque: the device carries the arm) or ``active``: shoulder and elbow
@@ -26,46 +24,12 @@ import numpy as np
 
 from coexos_id.control.profile import PARTICIPANTS
 from coexos_id.model import names
-
-
-def _quat(axis, angle) -> np.ndarray:
-    """(T,) angles about a fixed axis -> (T, 4) unit quaternions (w, x, y, z)."""
-    half = 0.5 * np.asarray(angle, float)[:, None]
-    return np.concatenate([np.cos(half), np.asarray(axis, float) * np.sin(half)], axis=1)
-
-
-def _quat_mul(a, b) -> np.ndarray:
-    """Hamilton product of (T, 4) quaternions."""
-    w1, x1, y1, z1 = a.T
-    w2, x2, y2, z2 = b.T
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=1)
+from coexos_id.model.pose import shoulder_quat
 
 
 def _cross(a, b) -> np.ndarray:
     """a x b of 3-vectors (cheaper than ``np.cross`` for one pair)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def shoulder_quat(q_ref, side: str = "right") -> np.ndarray:
-    """The shoulder's quaternion aligned with R1-R3 of ``q_ref`` (T, 5) -> (T, 4)."""
-    q = np.atleast_2d(np.asarray(q_ref, float))
-    quat = _quat_mul(_quat_mul(_quat([0, 0, 1], q[:, 0]), _quat([0, -1, 0], q[:, 1])), _quat([0, 0, -1], q[:, 2]))
-    if side == "left":              # mirrored axial vectors, see model.mirror_spec
-        quat = quat * np.array([1.0, 1.0, -1.0, -1.0])
-    return quat
-
-
-def strapping_qpos(m: mujoco.MjModel, q_ref0, side: str = "right") -> np.ndarray:
-    """The strapping pose (nq,) at the reference ``q_ref0`` (5,) [rad] (see the module docstring)."""
-    q_ref0 = np.asarray(q_ref0, float)
-    jq = lambda n: int(m.jnt_qposadr[m.joint(n).id])
-    qpos = np.zeros(m.nq)
-    qpos[[jq(n) for n in names.ACTIVE_JOINTS]] = q_ref0
-    sh = jq(names.SHOULDER)
-    qpos[sh:sh + 4] = shoulder_quat(q_ref0, side)[0]
-    qpos[jq(names.ELBOW)], qpos[jq(names.PRONATION)] = q_ref0[3], q_ref0[4]
-    return qpos
 
 
 class Participant:

@@ -32,7 +32,8 @@ import mujoco
 import numpy as np
 
 from coexos_id.control.identified import numpy_tree
-from coexos_id.control.sim.participant import Participant, strapping_qpos
+from coexos_id.control.sim.participant import Participant
+from coexos_id.model import pose
 from coexos_id.physics.forcelaws import humeral_elevation_rad, tissue_wrench
 from coexos_id.model import names
 
@@ -88,7 +89,7 @@ class Plant:
         """At rest in the strapping pose at ``q_start`` (5,) [rad], tissue relaxed, every brake
         engaged there; the step count and the participant's start are kept."""
         mujoco.mj_resetData(self.m, self.d)
-        self.d.qpos[:] = strapping_qpos(self.m, q_start, self.side)
+        self.d.qpos[:] = pose.strapping_qpos(pose.strapping_source(self.m), np.asarray(q_start, float), self.side)
         mujoco.mj_kinematics(self.m, self.d)          # the pose's frames before the first step
         self.braked = np.ones(5, bool)
         self.brake_pos = self.q
