@@ -36,6 +36,16 @@ def rel_dev(a, b) -> float:
     return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-300))
 
 
+def native_rollout(sim, p, cond, q_ref, qd_ref, cfg, m):
+    """One trial on the native model ``m`` (written in place): ``backend.rollout_lanes`` without its pool."""
+    n = q_ref.shape[0] // sim.substeps * sim.substeps
+    q_ref, qd_ref = np.asarray(q_ref[:n], float), np.asarray(qd_ref[:n], float)
+    native.write_native_params(m, p, cond, cfg, sim.sex)
+    z0 = native.initial_state(m, sim.initial_qpos(q_ref[0], np))
+    states, sens = native.rollout_batch(m, z0, native.controls(q_ref, qd_ref)[None], nthread=1)
+    return native.trajectory_from(m, z0, states[0], sens[0], q_ref, sim.substeps)
+
+
 def assert_traj_close(nat, other, rel=REL):
     devs = {f: rel_dev(getattr(nat, f), getattr(other, f)) for f in FIELDS}
     assert all(np.asarray(getattr(nat, f)).shape == np.asarray(getattr(other, f)).shape for f in FIELDS)
@@ -64,7 +74,7 @@ def test_native_matches_the_c_oracle_over_a_whole_trial(sims, models, side, case
     assert q.shape[0] * sim.dt > 3.8                      # the whole trial (fast_reference cuts at 60 s)
     cond = spec.condition()
     c = c_reference.rollout_c(sim, default_params, cond, q, qd, sim_config)
-    nat = native.rollout(sim, default_params, cond, q, qd, sim_config, m=models[side])
+    nat = native_rollout(sim, default_params, cond, q, qd, sim_config, models[side])
     # Until the sliders' first breakaways the two agree to rounding; each stick-slip transition then
     # amplifies a rounding difference about 100-fold (measured: 1e-15 -> 1e-13 -> 1e-11 -> 1e-9 over
     # Experiment I's 3.85 s), as it would between any two implementations of the same friction law.
@@ -184,7 +194,7 @@ def test_writer_changes_rollout_like_a_fresh_model(sim, default_params, sim_conf
 
     # the condition is a parameter too: locking through the writer = the oracle's locked trial
     spec, q, qd = fast_reference(sim, "IV", seconds=0.2, elbow_deg=150.0)
-    nat = native.rollout(sim, p_b, spec.condition(), q, qd, sim_config, m=m)
+    nat = native_rollout(sim, p_b, spec.condition(), q, qd, sim_config, m)
     assert_traj_close(nat, c_reference.rollout_c(sim, p_b, spec.condition(), q, qd, sim_config))
 
 
@@ -268,7 +278,7 @@ def test_scene_native_xml_runs_the_full_physics(sim, default_params, sim_config)
     assert strap_z[-1] - strap_z[0] > 0.05                    # and really lifted (phi 0 -> 45 deg)
     # the same physics as the engine's rollout (to the MJCF's printed precision)
     states, sens = native.rollout_batch(m, z0, u[None], nthread=1)
-    nat = native.rollout(sim, default_params, spec.condition(), q, qd, sim_config)
+    nat = native_rollout(sim, default_params, spec.condition(), q, qd, sim_config, native.native_model_for(sim))
     xml = native.trajectory_from(m, z0, states[0], sens[0], q, sim.substeps)
     assert_traj_close(xml, nat, rel=1e-5)
 

@@ -18,6 +18,14 @@ from coexos_id.physics.forces import SimConfig
 from coexos_id.physics.sim import Simulator
 
 
+def fit_engine(backend_name: str, mode: str) -> str:
+    """The fit's engine: ``physics.backend.resolve`` of the recipe's ``backend``, except that ``"auto"``
+    with an exact Jacobian mode (``"vmap"``, ``"loop"``) is the engine that can give it, MJX."""
+    if backend_name == "auto" and mode in ("vmap", "loop"):
+        return "mjx"
+    return backend.resolve(backend_name)
+
+
 def resolve_jacobian_mode(mode: str, engine: str = "mjx") -> str:
     """``"auto"`` -> ``"fd"`` on a CPU or with the native engine, ``"vmap"`` on an accelerator; any
     other mode is checked and kept (the exact modes need ``engine = "mjx"``).

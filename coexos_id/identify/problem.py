@@ -27,7 +27,6 @@ from coexos_id.identify.config import (
     select_names,
 )
 from coexos_id.model import params
-from coexos_id.physics import backend as physics_backend
 from coexos_id.physics.forces import Condition, SimConfig, default_sim_config
 from coexos_id.physics.sim import Simulator
 
@@ -248,8 +247,7 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params
     prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.drive_feedforward else None,
                         cfg.start_transient_s) for t in trials]
     batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
-    # "auto" with an exact Jacobian mode asked for: the engine that can give it
-    engine = "mjx" if cfg.backend == "auto" and cfg.jacobian in ("vmap", "loop") else physics_backend.resolve(cfg.backend)
+    engine = jacobians.fit_engine(cfg.backend, cfg.jacobian)
     try:
         mode = jacobians.resolve_jacobian_mode(cfg.jacobian, engine)
     except ValueError as exc:

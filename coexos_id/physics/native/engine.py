@@ -15,8 +15,8 @@ writes the torque sensors and tissue forces into ``sensordata``; so a plain ``mu
 * :func:`write_native_params` is the one function that writes a parameter set, condition and
   simulation config into such a model, in place and without recompiling (the MJCF-level fields of
   :func:`coexos_id.model.build.field_updates` plus the numeric block).
-* :func:`rollout` is the counterpart of ``Simulator.rollout``;
-  :func:`rollout_batch` runs many (model, trial) lanes on threads through ``mujoco.rollout``.
+* :func:`rollout_batch` runs many (model, trial) lanes on threads through ``mujoco.rollout``;
+  ``physics.backend.rollout_lanes`` is the counterpart of ``Simulator.rollout`` built on it.
 
 Thread safety: the plugin never writes the model (the implicit friction slope goes onto the
 per-``MjData`` inertia diagonal of the step, see the C file), so one model may be shared by any
@@ -269,17 +269,3 @@ def trajectory_from(m, state0, states, sensordata, q_ref, substeps: int):
     torque, tissue = sensor_slices(m)
     return Trajectory(np.arange(n_log) * (dt * substeps), s[:, sl["qpos"]], s[:, sl["qvel"]],
                       np.asarray(q_ref, float)[idx], sens[:, torque], sens[:, tissue].reshape(n_log, 2, 3))
-
-
-def rollout(sim, p: Params, cond: Condition, q_ref, qd_ref, cfg: SimConfig, m: mujoco.MjModel | None = None):
-    """Native counterpart of ``Simulator.rollout`` (same sampling, NumPy)."""
-    q_ref, qd_ref = np.asarray(q_ref, float), np.asarray(qd_ref, float)
-    n = q_ref.shape[0] // sim.substeps * sim.substeps
-    q_ref, qd_ref = q_ref[:n], qd_ref[:n]
-    if m is None:
-        m = native_model_for(sim)
-    write_native_params(m, p, cond, cfg, sim.sex)
-    z0 = initial_state(m, np.asarray(sim.initial_qpos(q_ref[0])))
-    states, sens = rollout_batch(m, z0, controls(q_ref, qd_ref)[None], nthread=1)
-    return trajectory_from(m, z0, states[0], sens[0], q_ref, sim.substeps)
-
