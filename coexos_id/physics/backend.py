@@ -9,7 +9,9 @@
   engine for GPUs and for exact forward-mode Jacobians.
 
 Both return :class:`~coexos_id.physics.sim.Trajectory` rows sampled the same way (one per log
-interval, at its start); ``tests/test_native.py`` holds them to 1e-9 of each other.
+interval, at its start); ``tests/test_parity.py`` holds them to 1e-7 of each other in a trial's
+first second and 1e-5 over the whole trial (MJX rounds differently, and each slider breakaway
+amplifies a rounding difference about 100-fold).
 
     >>> traj = backend.rollout(sim, p, cond, q_ref, qd_ref, cfg)                  # auto: native on a CPU
     >>> trajs = backend.rollout_lanes(sim, [p1, p2], [cond] * 2, [q, q], [qd, qd], cfg)
