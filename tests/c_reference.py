@@ -4,8 +4,8 @@ in between from Python -- the same step as ``sim.Simulator.step`` in C MuJoCo.
 
 Was ``coexos_id/physics/reference.py`` (the simulated device's plant, 300-900 steps/s); the package now
 runs the same physics as the C plugin (``physics/native``).  Here it separates the plugin's physics from
-MJX's own numerics: native and this oracle agree to ~1e-13 over whole trials (``test_native.py``), MJX
-and C MuJoCo to ~1e-6 (``test_parity.py``).
+MJX's numerics: native and this oracle agree to ~1e-13 until the first slider breakaway (``test_native.py``);
+native and MJX in ``test_parity.py``.
 """
 
 from __future__ import annotations

@@ -67,7 +67,7 @@ def models(sims):
 def test_native_matches_the_c_oracle_over_a_whole_trial(sims, models, side, case, default_params, sim_config):
     """Native vs C MuJoCo stepped with the JAX force law from Python (``c_reference.rollout_c``) over
     every phase of a trial (3.85 s: settle, ramps, holds, return), every condition, both arms: the
-    plugin computes the force law exactly (MJX's own numerics differ more: test_parity.py)."""
+    plugin computes the force law exactly (against MJX: test_parity.py)."""
     experiment, kw = case
     sim = sims[side]
     spec, q, qd = fast_reference(sim, experiment, seconds=60.0, elbow_deg=150.0, **kw)

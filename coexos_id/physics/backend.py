@@ -9,9 +9,10 @@
   engine for GPUs and for exact forward-mode Jacobians.
 
 Both return :class:`~coexos_id.physics.sim.Trajectory` rows sampled the same way (one per log
-interval, at its start); ``tests/test_parity.py`` holds them to 1e-7 of each other in a trial's
-first second and 1e-5 over the whole trial (MJX rounds differently, and each slider breakaway
-amplifies a rounding difference about 100-fold).
+interval, at its start); ``tests/test_parity.py`` holds every log interval of a trial, started
+from the same state, to 1e-9 (measured 6e-14), and free-running trials to the trial's own rounding
+sensitivity (a slider passing the falling part of its Stribeck friction is unstable for a few
+milliseconds and amplifies any rounding difference: up to 3e-7 over trial III).
 
     >>> traj = backend.rollout(sim, p, cond, q_ref, qd_ref, cfg)                  # auto: native on a CPU
     >>> trajs = backend.rollout_lanes(sim, [p1, p2], [cond] * 2, [q, q], [qd, qd], cfg)

@@ -110,6 +110,8 @@ class Simulator:
         self._site_body = np.asarray(self.mj.site_bodyid)
         self._ancestor_dofs = _ancestor_dofs(self.mj)
         self._strapping_source = pose.strapping_source(self.mj)
+        ball = np.flatnonzero(self.mj.jnt_type == mujoco.mjtJoint.mjJNT_BALL)
+        self._balls = [(int(self.mj.jnt_qposadr[j]), int(self.mj.jnt_dofadr[j])) for j in ball]
 
     # -- state -------------------------------------------------------------
     def initial_qpos(self, q_ref0, xp=jnp) -> jax.Array:
@@ -160,8 +162,16 @@ class Simulator:
         d = mjx.fwd_actuation(mt, d)
         d = mjx.fwd_acceleration(mt, d)
         d = d.replace(qacc=d.qacc_smooth)
-        d = mjx.euler(mt, d)
-        return d, state, forces
+        return self.euler(mt, d), state, forces
+
+    def euler(self, mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+        """``mjx.euler`` (damping implicit), with the ball joints turned as C MuJoCo turns them
+        (:func:`quat_integrate`; MJX does not turn one slower than 1e-8 rad/s)."""
+        d_next = mjx.euler(mx, d)
+        qpos = d_next.qpos
+        for qa, va in self._balls:
+            qpos = qpos.at[qa:qa + 4].set(quat_integrate(d.qpos[qa:qa + 4], d_next.qvel[va:va + 3], self.dt))
+        return d_next.replace(qpos=qpos)
 
     def sensor_torque(self, p: Params, qvel_before, qvel_after, forces: StepForces):
         a = jnp.array(self.idx.active_dof)
@@ -233,6 +243,25 @@ class Simulator:
         (d_end, s_end), (qpos, qvel, qr0, torque, tissue) = jax.lax.scan(interval, (d0, state0), (q_ref, qd_ref))
         time = jnp.arange(n_log, dtype=dtype) * self.log_dt
         return Trajectory(time, qpos, qvel, qr0, torque, tissue), self.pack_state(d_end.qpos, d_end.qvel, s_end)
+
+
+def quat_integrate(quat, w, h):
+    """``quat`` (4,) turned by the angular velocity ``w`` (3,, local frame) for ``h`` seconds, as C
+    MuJoCo's ``mju_quatIntegrate`` does: by the angle ``h |w|`` about ``w / |w|``, then normalised.
+
+    ``mjx.euler`` (mujoco-mjx 3.17, ``math.quat_integrate``) takes ``|w|`` as 0 whenever every
+    component of ``w`` is within 1e-8 rad/s (``math.norm`` tests ``jnp.allclose(w, 0)``): a ball
+    joint creeping slower than that stands still in MJX and turns in C MuJoCo, the one place where
+    the two engines differ by more than rounding (tests/test_parity.py).  Written with
+    ``sinc(h |w| / 2)`` (its series near 0), so its derivatives are right at ``w = 0`` too.
+    """
+    a2 = 0.25 * h * h * (w @ w)                              # (h |w| / 2)^2
+    small = a2 < 1e-8                                        # the series is exact to rounding below
+    a = jnp.sqrt(jnp.where(small, 1.0, a2))
+    cos_a = jnp.where(small, 1.0 - a2 / 2.0 + a2 * a2 / 24.0, jnp.cos(a))
+    sinc_a = jnp.where(small, 1.0 - a2 / 6.0 + a2 * a2 / 120.0, jnp.sin(a) / a)
+    q = pose.quat_mul(quat, jnp.concatenate([cos_a[None], (0.5 * h * sinc_a) * w]), jnp)
+    return q / jnp.linalg.norm(q)
 
 
 def passive_displacements(sim: Simulator, traj: Trajectory) -> jax.Array:
