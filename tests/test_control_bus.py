@@ -157,7 +157,9 @@ def test_drives_stop_by_themselves_when_the_master_heartbeat_stops(tmp_path, fas
     hb = round(fast.bus.master_heartbeat_ms * 1e-3 / T)
     last = (math.ceil(0.4 / T / hb) - 1) * hb * T           # the loop sends it every `hb` cycles
     assert last + timeout <= ev.cycle * T <= last + timeout + 3 * T
-    assert all(d.state == cia402.FAULT for d in res.device.drives)
+    # 0x6007 = 3 (written by the master): quick stop, then SWITCH ON DISABLED -- no fault bit (CiA 402)
+    assert all(d.state == cia402.SWITCH_ON_DISABLED and d.error_code == 0 for d in res.device.drives)
+    assert ev.fault is Fault.EMCY and "0x8130" in res.summary["safety_events"][0]
 
 
 def test_start_refused_when_the_sensors_disagree_with_the_model(tmp_path, fast):
@@ -222,3 +224,57 @@ def test_passive_mode_tracks_and_the_feedforward_cuts_the_tracking_error(tmp_pat
         assert np.degrees(np.nanmax(r.columns("q", "_rad")[run_rows, 1])) > 75.0     # it did elevate the arm
     assert np.degrees(errs[True]) < 0.5
     assert errs[True] < 0.5 * errs[False]
+
+
+def test_a_drive_that_drops_out_of_switched_on_during_rest_is_walked_back(tmp_path, fast):
+    """In REST (brakes holding) a quick stop command takes a drive from SWITCHED ON to SWITCH ON
+    DISABLED (CiA 402: QUICK STOP ACTIVE exists only from OPERATION ENABLED); the master walks it back
+    and the rest check counts only cycles with every drive SWITCHED ON."""
+    res = run(tmp_path, fast, faults=["quick_stop@0.05:R3"], duration=0.2)
+    (_, _, n_sync), = res.device.injected
+    sw = res.device.arrays()["state"][:, 2]
+    assert any(cia402.state_of(int(x)) != cia402.SWITCHED_ON for x in sw[n_sync - 1:n_sync + 3])   # it dropped out
+    assert res.summary["safety_events"] == [] and res.run.enabled_cycle is not None
+
+
+@pytest.mark.parametrize("t_s, phase", [(T_FAULT, Phase.RUN)])
+def test_a_drive_that_quick_stops_on_its_own_is_a_fault_in_every_phase(tmp_path, fast, t_s, phase):
+    """Issue 22: a drive that quick-stops by itself (no EMCY, no fault bit) went unnoticed -- in RUN
+    the loop kept sending enable operation to it.  Now: DRIVE_STOPPED within two cycles of the drive
+    reporting QUICK STOP ACTIVE, quick stop and zero torque to every drive, latched; the stopped drive
+    is left to finish its ramp (QUICK STOP, not DISABLE VOLTAGE, while it ramps)."""
+    res = run(tmp_path, fast, faults=[f"quick_stop@{t_s}:R3"], duration=0.6)
+    ev = res.run.events[0]
+    assert ev.fault is Fault.DRIVE_STOPPED and ev.joint == "R3" and "QUICK STOP ACTIVE" in ev.detail
+    (_, _, n_sync), = res.device.injected
+    k_event = n_sync - 1                        # the cycle whose SYNC carried the injection
+    assert ev.cycle - k_event <= 2
+    assert res.run.column("phase")[res.run.column("cycle") == ev.cycle - 1][0] == phase
+    k_stop = first_quick_stop(res)
+    assert k_stop - ev.cycle <= 1
+    assert_latched_stop(res, k_stop)
+    cw = res.run.columns("controlword")[:, 2]
+    sw = res.run.columns("statusword")[:, 2].astype(int)
+    in_qs = np.array([cia402.state_of(int(s)) == cia402.QUICK_STOP for s in sw]) & (res.run.column("cycle") >= k_stop)
+    if in_qs.any():
+        assert (cw[in_qs] == cia402.CW_QUICK_STOP).all()      # the ramp is not cut short
+
+
+def test_drives_stop_by_themselves_when_the_master_stops_its_rpdos(tmp_path, fast):
+    """Issue 22: with the heartbeat on a kernel/periodic task, a hung loop no longer silences it; the
+    master writes RPDO deadline monitoring (0x1400:5 = drive_consumer_timeout_ms) so the drives notice
+    a loop that stops commanding them: EMCY 0x8250, then 0x6007 = 3 (quick stop).  SYNC and the
+    heartbeat go on here; only the RPDOs stop."""
+    T = fast.bus.period_s
+
+    def on_ready(loop):
+        orig = loop.master.command
+        loop.master.command = lambda cw, tq: orig(cw, tq) if loop.master._cycle * T < 0.4 else None
+    res = run(tmp_path, fast, on_ready=on_ready, duration=1.0)
+    for d in res.device.drives:
+        assert d.rpdo_timer_ms == fast.bus.drive_consumer_timeout_ms
+        assert d.state == cia402.SWITCH_ON_DISABLED and d.error_code == 0
+    ev = res.run.events[0]
+    assert ev.fault is Fault.EMCY and "0x8250" in ev.detail
+    timeout = fast.bus.drive_consumer_timeout_ms * 1e-3
+    assert 0.4 + timeout <= ev.cycle * T <= 0.4 + timeout + 3 * T

@@ -1,5 +1,7 @@
 """Device profile (strict TOML), bus schedule, the CiA 402 state machine helpers and unit conversions."""
 
+import dataclasses
+
 import canopen
 import numpy as np
 import pytest
@@ -124,3 +126,14 @@ def test_unit_conversions_round_trip(profile):
     np.testing.assert_allclose(cia402.permille_to_torque(pm[:2], j.rated_torque_nm), [12.0, -48.0])
     # a reversed encoder flips the sign, an offset shifts the zero
     assert cia402.counts_to_rad(1000 + 2**17, 2**19, -1, 1000) == pytest.approx(-np.pi / 2)
+
+
+def test_feedback_wait_must_cover_the_tpdos_wire_time_and_the_drive_latency(profile):
+    """Issue 22: at 500 Hz SYNC + every TPDO take 1,186 us of wire time; the old 60 % wait (1,200 us)
+    left 14 us for the drives to answer."""
+    s = check_schedule(profile)
+    assert s["feedback_wait_us"] >= s["feedback_us"] > s["sync_us"] + s["tpdo_us"]
+    short = dataclasses.replace(profile, bus=dataclasses.replace(profile.bus, feedback_wait_fraction=0.6))
+    with pytest.raises(ProfileError, match=r"\[bus\] feedback_wait_fraction = 0.6 waits 1200 us .* 1186 us of wire time "
+                                           r"plus 150 us of drive latency .* use feedback_wait_fraction >= 0.67"):
+        check_schedule(short)

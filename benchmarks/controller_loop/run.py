@@ -21,6 +21,9 @@ A. Timing at 1 kHz over --seconds (60) of wall clock, side by side:
        profile's own watchdogs (a stale-feedback, heartbeat or overrun fault ends the session, as
        it would on the device): normal scheduling, and ``--rt-priority`` (SCHED_FIFO 10) where
        allowed.  Figures as A2 over the run phase, plus how the session ended.
+   A4  (also ``--gaps`` alone) one whole real-time session -- device boot, configure, enable, 10 s
+       of run, an injected EMCY (fault phase), shutdown -- and the largest gaps of the master's
+       heartbeat and of SYNC in its bus log, against half the drives' consumer time (0x1016).
 
 B. Compensation quality in simulation (lock-step, the native-engine plant with the default parameters as the
    truth and the controller's model): Experiment IV (90 deg plane, elbow extended, 45 -> 120 -> 45 deg
@@ -209,6 +212,45 @@ def realtime_sim_runs(seconds: float) -> dict:
     return out
 
 
+# ---------------------------------------------------------------------------- A4
+
+def session_gaps(seconds: float = 10.0, rt_priority: int | None = None) -> dict:
+    """A4: one real-time ``control --sim`` session from boot to shutdown -- the device process boots,
+    configure, enable, run ``seconds``, an injected drive EMCY (the fault phase), shutdown -- and the
+    largest gaps of the master's heartbeat (0x700 + master id) and of SYNC in its bus log, against
+    the drives' consumer time (0x1016): each must stay below half of it."""
+    from coexos_id.control.buslog import largest_gaps
+    from coexos_id.control.profile import load_profile
+    from coexos_id.control.session import SessionConfig, run_session
+    from coexos_id.control.sim.faults import FaultSpec
+    from coexos_id.experiments import protocol
+    prof = load_profile(real_bus=False)
+    b = prof.bus
+    start_s = prof.safety.rest_check_s * 2 + 0.3                  # rest check and enable, on SYNC time
+    fault = FaultSpec.parse(f"emcy@{start_s + seconds:.2f}:R3")
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run_session(SessionConfig(params_path=None, mode="passive", profile_path=prof, sim=True, realtime=True,
+                                        spec=protocol.experiment("IV"), duration_s=seconds + 5.0,
+                                        out_dir=Path(tmp) / "s", write_trial=False, rt_priority=rt_priority,
+                                        faults=(fault,)))
+        gaps = largest_gaps(Path(tmp) / "s" / "bus.blf", (0x700 + b.master_node_id, 0x080))
+    hb, sync = gaps[0x700 + b.master_node_id], gaps[0x080]
+    return {"rt_priority": rt_priority, "consumer_time_ms": b.drive_consumer_timeout_ms,
+            "heartbeat_period_ms": b.master_heartbeat_ms, "sync_period_ms": b.period_s * 1e3,
+            "heartbeat_frames": hb["frames"], "heartbeat_largest_gap_ms": 1e3 * (hb["largest_gap_s"] or float("nan")),
+            "heartbeat_gap_at_s": hb["at_s"], "sync_frames": sync["frames"],
+            "sync_largest_gap_ms": 1e3 * (sync["largest_gap_s"] or float("nan")), "sync_gap_at_s": sync["at_s"],
+            "run_cycles": res.run.run_cycles, "events": res.summary["safety_events"][:3]}
+
+
+def _print_a4(r: dict) -> None:
+    half = r["consumer_time_ms"] / 2
+    print(f"  master heartbeat: {r['heartbeat_frames']} frames, largest gap {r['heartbeat_largest_gap_ms']:.1f} ms "
+          f"(at {r['heartbeat_gap_at_s']:.2f} s; period {r['heartbeat_period_ms']} ms, half the consumer time {half:g} ms)")
+    print(f"  SYNC: {r['sync_frames']} frames, largest gap {r['sync_largest_gap_ms']:.1f} ms (at {r['sync_gap_at_s']:.2f} s; "
+          f"period {r['sync_period_ms']:g} ms); {r['run_cycles']} run cycles; ended by: {'; '.join(r['events']) or '-'}")
+
+
 # ---------------------------------------------------------------------------- B
 
 def quality_run(mode: str, feedforward: bool, released: bool, participant: str | None = None,
@@ -270,12 +312,13 @@ def main(argv=None) -> int:
     ap.add_argument("--timing", action="store_true")
     ap.add_argument("--quality", action="store_true")
     ap.add_argument("--realtime-sim", action="store_true", help="part A3 only")
+    ap.add_argument("--gaps", action="store_true", help="part A4 only: a whole session's heartbeat and SYNC gaps")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     ap.add_argument("--no-variants", action="store_true",
                     help="part B without the adapting participant and the softer P1/P2 springs (8 runs, not 12)")
     args = ap.parse_args(argv)
-    both = not (args.timing or args.quality or args.realtime_sim)
+    both = not (args.timing or args.quality or args.realtime_sim or args.gaps)
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=True)
     out = {"machine": f"{_cpu()}, {os.cpu_count()} cores, Python {platform.python_version()}",
@@ -303,6 +346,20 @@ def main(argv=None) -> int:
         print(f"\nA3. control --sim in real time at 500 Hz, {args.seconds:g} s of run phase")
         out["A3"] = realtime_sim_runs(args.seconds)
         _print_a3(out["A3"])
+    if args.timing or args.gaps or both:
+        print("\nA4. a whole real-time session (boot, configure, enable, run 10 s, fault, shutdown): gaps in bus.blf")
+        out["A4"] = {"normal scheduling": session_gaps(10.0)}
+        try:
+            from coexos_id.control import realtime
+            realtime.check_fifo_priority(10)
+        except PermissionError as e:
+            out["A4"]["--rt-priority 10"] = {"skipped": str(e)}
+        else:
+            out["A4"]["--rt-priority 10"] = session_gaps(10.0, rt_priority=10)
+        for name, r in out["A4"].items():
+            print(f"  {name}:" + (f" not run ({r['skipped']})" if "skipped" in r else ""))
+            if "skipped" not in r:
+                _print_a4(r)
     if args.quality or both:
         print("\nB. compensation quality, Experiment IV (lock-step simulation)")
         # (label, mode, participant, P1/P2 scale, released, compensated); each group's first row is its baseline

@@ -54,7 +54,8 @@ def _sim_args(g) -> None:
                    help="active participant's strength, fraction of their own arm's weight they carry (1)")
     g.add_argument("--fault", action="append", default=[], metavar="KIND@T[:ARG][/DUR]",
                    help="inject a fault at T s of SYNC time: frame_loss@T:P, delay@T:S, drive_fault@T:R2, emcy@T:R2, "
-                        "heartbeat_stop@T:R4, encoder_spike@T:R2[=RAD], bus_off@T, estop@T (repeatable)")
+                        "heartbeat_stop@T:R4, encoder_spike@T:R2[=RAD], bus_off@T, estop@T, quick_stop@T:R2 "
+                        "(the drive stops on its own) (repeatable)")
     g.add_argument("--seed", type=int, default=0)
 
 

@@ -16,7 +16,6 @@ loop thread calls :meth:`Master.sync`, :meth:`Master.wait_feedback`, :meth:`Mast
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 
@@ -26,54 +25,14 @@ import numpy as np
 
 from coexos_id.control import cia402
 from coexos_id.control.buslog import BusLog, LoggingBus
+from coexos_id.control.feedback import Feedback, GuardedListener
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.safety import EStopInput, Fault, HeartbeatWatchdog
 from coexos_id.model import names
 
-CAN_ERR_BUSOFF = 0x40            # socketcan error class (linux/can/error.h)
-CAN_ERR_CRTL = 0x04
-
 
 class MasterError(RuntimeError):
     """The bus or a node is not usable; the message names the node and what to check."""
-
-
-# ---------------------------------------------------------------------------
-
-@dataclasses.dataclass
-class Feedback:
-    """One snapshot of the drives' feedback (raw integers) and its freshness."""
-    statusword: np.ndarray         # (5,)
-    torque_permille: np.ndarray    # (5,)
-    position_counts: np.ndarray    # (5,)
-    velocity_counts_s: np.ndarray  # (5,)
-    rx_cycle: np.ndarray           # (5, 2) cycle of the last TPDO1 / TPDO2 of each drive (-1: never)
-    draw_wire_counts: np.ndarray   # (3,)
-    draw_wire_cycle: int
-
-
-class _GuardedListener(can.Listener):
-    """Error frames and receive errors -> faults; never raises."""
-
-    def __init__(self, master: "Master"):
-        self.master = master
-
-    def on_message_received(self, msg: can.Message) -> None:
-        try:
-            if msg.is_error_frame:
-                cls = int(msg.arbitration_id)
-                if cls & CAN_ERR_BUSOFF:
-                    self.master._report(Fault.BUS_OFF, None, f"bus-off error frame (class 0x{cls:X})")
-                else:
-                    self.master._report(Fault.BUS_ERROR, None, f"error frame class 0x{cls:X} data {bytes(msg.data).hex()}")
-        except Exception as e:
-            self.master._report(Fault.BUS_ERROR, None, f"error-frame handler failed: {e!r}")
-
-    def on_error(self, exc: Exception) -> None:
-        try:
-            self.master._report(Fault.BUS_ERROR, None, f"receive failed: {exc!r}")
-        except Exception:
-            pass
 
 
 class Master:
@@ -133,7 +92,7 @@ class Master:
         self.network.NOTIFIER_CYCLE = 0.05        # receive timeout per Notifier turn: a prompt disconnect
         if self.bus_log is not None:
             self.network.listeners.append(self.bus_log)
-        self.network.listeners.append(_GuardedListener(self))
+        self.network.listeners.append(GuardedListener(self))
         for i, j in enumerate(self.joints):
             node = canopen.RemoteNode(j.node_id, str(self.profile.drive_eds))
             node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
@@ -157,7 +116,23 @@ class Master:
                 except Exception as e:
                     self._report(Fault.ESTOP, None, f"e-stop frame handler failed: {e!r}")
             self.network.subscribe(self.profile.estop.cob_id, on_estop)
+        for cob_id in sorted({j.torque_sensor_cob_id for j in self.joints if j.torque_sensor == "node"}):
+            self.network.subscribe(cob_id, self._sensor_node_cb(cob_id))
         self.network.connect()
+
+    def _sensor_node_cb(self, cob_id: int):
+        """A separate torque-sensor node's PDO: each joint wired to it reads its INTEGER16."""
+        picks = [(i, j.torque_sensor_byte) for i, j in enumerate(self.joints)
+                 if j.torque_sensor == "node" and j.torque_sensor_cob_id == cob_id]
+        fb = self._fb
+
+        def cb(can_id, data, timestamp) -> None:
+            try:
+                for i, off in picks:
+                    fb.torque_permille[i] = int.from_bytes(bytes(data[off:off + 2]), "little", signed=True)
+            except Exception as e:
+                self._report(Fault.BUS_ERROR, None, f"torque-sensor PDO 0x{cob_id:X} decode failed: {e!r}")
+        return cb
 
     def _heartbeat_cb(self, i: int):
         def cb(state: int) -> None:
@@ -234,6 +209,15 @@ class Master:
         if rated_mnm != want:
             raise MasterError(f"{name} (node {node.id}): motor rated torque 0x6076 = {rated_mnm} mN*m but the profile "
                               f"says {want} mN*m (joints.{name}.motor_rated_torque_nm); torques would be scaled wrong")
+        od = node.object_dictionary
+        present = {i for i in (cia402.SI_UNIT_VELOCITY, cia402.GEAR_RATIO) if i in od}
+        problem = cia402.units_mismatch(j, self._sdo(name, node, cia402.SI_UNIT_VELOCITY)
+                                        if cia402.SI_UNIT_VELOCITY in present else None,
+                                        (self._sdo(name, node, cia402.GEAR_RATIO, 1), self._sdo(name, node, cia402.GEAR_RATIO, 2))
+                                        if cia402.GEAR_RATIO in present else None)
+        if problem:
+            raise MasterError(f"{name} (node {node.id}): {problem}; fix [joints.{name}] in {self.profile.path} "
+                              f"or the drive's parameters")
         self._sdo(name, node, cia402.CONTROLWORD, value=cia402.CW_DISABLE_VOLTAGE)
         self._sdo(name, node, cia402.MODES_OF_OPERATION, value=cia402.CST)
         self._sdo(name, node, cia402.QUICK_STOP_OPTION, value=2)
@@ -241,7 +225,7 @@ class Master:
         limit = int(min(1000, np.ceil(j.torque_limit_nm / j.rated_torque_nm * 1000)))
         self._sdo(name, node, cia402.MAX_TORQUE, value=limit)
         self._sdo(name, node, cia402.TARGET_TORQUE, value=0)
-        self._configure_pdos(node, "tpdo", cia402.TPDO_MAPPING, name)
+        self._configure_pdos(node, "tpdo", cia402.tpdo_mapping(j), name)
         self._configure_pdos(node, "rpdo", cia402.RPDO_MAPPING, name)
         self._configure_comm(node, name)
         shown = self._sdo(name, node, cia402.MODES_DISPLAY)
@@ -261,6 +245,8 @@ class Master:
                             raise MasterError(f"{name}: object 0x{index:04X}:{sub} missing from the EDS")
                     pdo_map.trans_type = cia402.SYNC_TRANSMISSION
                     pdo_map.enabled = True
+                    if which == "rpdo" and 5 in pdo_map.com_record.od:    # deadline monitoring: a loop that
+                        pdo_map.event_timer = self.profile.bus.drive_consumer_timeout_ms   # stops its RPDOs stops the drives
                 else:
                     pdo_map.enabled = False
                 pdo_map.save()
@@ -287,12 +273,15 @@ class Master:
             return cb
         i = self.nodes.index(node)
         codec = (cia402.TPDO1, cia402.TPDO2)[k]
+        own_sensor = self.joints[i].torque_sensor != "node"      # else the sensor node's PDO fills it
 
         def cb(pdo_map) -> None:
             try:
                 a, b = codec.unpack_from(pdo_map.data)
                 if k == 0:
-                    fb.statusword[i], fb.torque_permille[i] = a, b
+                    fb.statusword[i] = a
+                    if own_sensor:
+                        fb.torque_permille[i] = b
                 else:
                     fb.position_counts[i], fb.velocity_counts_s[i] = a, b
                 with self._lock:
@@ -343,8 +332,12 @@ class Master:
         self.network.sync.transmit()
 
     def heartbeat(self) -> None:
-        """The master's heartbeat, sent by the control loop itself: if the loop stops, the drives'
-        consumer watchdog (0x1016) stops them.  The first call ends the start-up producer thread."""
+        """The master's heartbeat from the control loop -- on SYNC time (lock-step simulation) only,
+        where the drives' consumer watchdog counts SYNC time too; its first call ends the periodic
+        task.  In real time the periodic task of :meth:`start` (the interface's own, kernel-timed
+        where it has one: ``LoggingBus``) sends it until :meth:`close`: a Python pause cannot stop it."""
+        if not self.sync_time:
+            return
         if self._heartbeat_task is not None:
             self._heartbeat_task.stop()
             self._heartbeat_task = None

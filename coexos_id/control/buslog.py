@@ -84,21 +84,24 @@ class LoggingBus(can.BusABC):
     def __init__(self, inner: can.BusABC, on_sent=None):
         self.inner = inner
         self.on_sent = on_sent
+        self._lock = threading.Lock()            # the heartbeat thread and the loop share the inner bus
         self.channel_info = f"logged {getattr(inner, 'channel_info', inner)}"
         super().__init__(channel=getattr(inner, "channel", None))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.inner.send(msg, timeout)
+        with self._lock:
+            self.inner.send(msg, timeout)
         self._log(msg)
 
     def send_many(self, msgs: list[can.Message]) -> None:
         """Send frames in order, in one write where the inner bus can (``send_many``)."""
         many = getattr(self.inner, "send_many", None)
-        if many is not None:
-            many(msgs)
-        else:
-            for msg in msgs:
-                self.inner.send(msg)
+        with self._lock:
+            if many is not None:
+                many(msgs)
+            else:
+                for msg in msgs:
+                    self.inner.send(msg)
         for msg in msgs:
             self._log(msg)
 
@@ -110,6 +113,15 @@ class LoggingBus(can.BusABC):
                                      is_fd=msg.is_fd, is_rx=False, bitrate_switch=msg.bitrate_switch,
                                      error_state_indicator=msg.error_state_indicator))
 
+    def _send_periodic_internal(self, msgs, period, duration=None, autostart=True, modifier_callback=None):
+        """The inner bus's own cyclic sender where it has one (socketcan: the kernel's broadcast
+        manager, which no Python pause can stop; its frames reach the log as received frames, the
+        kernel loops them back); else python-can's thread-based sender through :meth:`send`, logged."""
+        if type(self.inner)._send_periodic_internal is not can.BusABC._send_periodic_internal:
+            return self.inner.send_periodic(msgs, period, duration, store_task=False, autostart=autostart,
+                                            modifier_callback=modifier_callback)
+        return super()._send_periodic_internal(msgs, period, duration, autostart, modifier_callback)
+
     def _recv_internal(self, timeout):
         return self.inner.recv(timeout), True
 
@@ -120,3 +132,24 @@ class LoggingBus(can.BusABC):
     def shutdown(self) -> None:
         super().shutdown()
         self.inner.shutdown()
+
+
+def largest_gaps(path: str | Path, cob_ids) -> dict[int, dict]:
+    """Per COB-ID of ``cob_ids``: frames in the log at ``path`` (BLF, ASC, candump), the largest gap
+    between two consecutive ones [s] and when it ended (s after the log's first frame).  For the
+    master's heartbeat and SYNC of a whole session: below half the drives' consumer time, or a real
+    drive would have stopped."""
+    times: dict[int, list[float]] = {int(c): [] for c in cob_ids}
+    t_first = None
+    for msg in can.LogReader(str(path)):
+        t_first = msg.timestamp if t_first is None else t_first
+        if not msg.is_error_frame and msg.arbitration_id in times:
+            times[msg.arbitration_id].append(msg.timestamp)
+    out = {}
+    for cid, t in times.items():
+        t = sorted(t)
+        gaps = [b - a for a, b in zip(t, t[1:])]
+        k = max(range(len(gaps)), key=gaps.__getitem__) if gaps else None
+        out[cid] = {"frames": len(t), "largest_gap_s": gaps[k] if gaps else None,
+                    "at_s": t[k + 1] - t_first if gaps else None}
+    return out

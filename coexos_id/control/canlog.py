@@ -234,6 +234,10 @@ def import_can_log(path: str | Path, profile: DeviceProfile, *, max_gap_samples:
     if on_gap not in ("error", "truncate"):
         raise ValueError("on_gap must be 'error' or 'truncate'")
     path = Path(path)
+    on_node = [j.name for j in profile.joints if j.torque_sensor == "node"]
+    if on_node:                                 # TPDO1 carries 0x6077 for them, not the sensor
+        raise CanLogError(f"{path}: {', '.join(on_node)} read their torque sensor from a separate node's PDO "
+                          f"(torque_sensor = 'node' in {profile.path}); importing such a log is not supported yet")
     msgs = read_log(path) if messages is None else messages
     dec = decode(msgs, profile, source=str(path))
     lo, hi = _complete_span(dec, profile, path)
@@ -293,12 +297,11 @@ def _streams(dec: dict, profile: DeviceProfile, lo: int, hi: int, passive_locked
     cpr = np.array([x.encoder_counts_per_rev for x in j], float)
     dirn = np.array([x.direction for x in j], float)
     zero = np.array([x.zero_offset_counts for x in j], float)
-    rated = profile.rated_torque_nm
     streams = {}
     for i, jp in enumerate(j):
         streams[f"angle_{jp.name}_rad"] = (cia402.counts_to_rad(dec["position"][lo:hi, i], cpr[i], dirn[i], zero[i]),
                                            f"{jp.name}.tpdo2")
-        streams[f"torque_{jp.name}_nm"] = (cia402.permille_to_torque(dec["torque_pm"][lo:hi, i], rated[i]),
+        streams[f"torque_{jp.name}_nm"] = (dec["torque_pm"][lo:hi, i] * jp.sensor_nm_per_count,
                                            f"{jp.name}.tpdo1")
     have_dw = profile.draw_wire is not None and np.isfinite(dec["draw_wire"][lo:hi]).any()
     if have_dw:

@@ -44,6 +44,8 @@ TARGET_TORQUE = 0x6071
 MAX_TORQUE = 0x6072                 # per mille: the drive's own torque limit (second layer)
 MOTOR_RATED_TORQUE = 0x6076         # mN*m
 TORQUE_ACTUAL = 0x6077
+GEAR_RATIO = 0x6091                 # sub1 motor revolutions, sub2 shaft revolutions (factor group)
+SI_UNIT_VELOCITY = 0x60A9           # bits 24-31 power of ten, 16-23 unit (0xB4 rev), 8-15 time (0x47 min)
 SUPPORTED_MODES = 0x6502
 ANALOGUE_INPUT_16 = 0x6401          # CiA 401
 
@@ -91,6 +93,33 @@ STATUSWORD_OF = {  # the canonical statusword of each state (bits 0-6), as a dri
 NMT_OPERATIONAL, NMT_PREOPERATIONAL, NMT_STOPPED = 0x05, 0x7F, 0x04
 
 
+def tpdo_mapping(joint) -> tuple:
+    """The TPDO mapping of one drive (``profile.JointProfile``): TPDO1 carries the torque sensor the
+    profile names (0x6077, or the drive's analog-input object); a separate sensor node leaves 0x6077."""
+    if joint.torque_sensor == "analog_input":
+        return (((STATUSWORD, 0, 16), (joint.torque_sensor_index, joint.torque_sensor_subindex, 16)),
+                TPDO_MAPPING[1])
+    return TPDO_MAPPING
+
+
+SI_VELOCITY_OF = {"rpm": 0x00B44700, "mrpm": 0xFDB44700}     # 0x60A9 codes (e.g. Synapticon, Nanotec, maxon)
+
+
+def units_mismatch(joint, si_unit_velocity: int | None, gear: tuple[int, int] | None) -> str | None:
+    """What of the drive's own unit objects contradicts the profile's joint (None: all agree or absent)."""
+    if si_unit_velocity is not None:
+        want = SI_VELOCITY_OF.get(joint.velocity_unit)
+        rev_per_min = (si_unit_velocity >> 8) & 0xFFFF == 0xB447
+        if (want is not None and si_unit_velocity != want) or (want is None and rev_per_min):
+            return (f"velocity unit 0x60A9 = 0x{si_unit_velocity:08X} but the profile says velocity_unit = "
+                    f"{joint.velocity_unit!r}" + (f" (0x{want:08X})" if want else ""))
+    if gear is not None and gear[1]:
+        ratio = gear[0] / gear[1]
+        if joint.velocity_side == "motor" and abs(ratio - joint.gear_ratio) > 1e-6 * joint.gear_ratio:
+            return f"gear ratio 0x6091 = {gear[0]}/{gear[1]} but the profile says gear_ratio = {joint.gear_ratio:g}"
+    return None
+
+
 def pdo_bytes(mapping) -> int:
     return sum(bits for _, _, bits in mapping) // 8
 
@@ -127,6 +156,22 @@ def controlword_towards(state: str, target: str = ENABLED) -> int:
     sent explicitly), so a fault stays latched until someone asks.
     """
     return _TOWARDS.get(target, {}).get(state, CW_DISABLE_VOLTAGE)
+
+
+def fault_controlword(state: str, statusword: int, quick_stop_elapsed_s: float, quick_stop_s: float) -> int:
+    """Controlword of one drive while the master holds a fault (target torque zero meanwhile).
+
+    OPERATION ENABLED gets QUICK STOP; QUICK STOP ACTIVE keeps getting it while the drive runs its
+    quick-stop ramp (0x605A, decelerations 0x6085/0x6087): DISABLE VOLTAGE would switch the power
+    stage off at once and cut the ramp short.  Only once the drive reports standstill (statusword
+    bit 10 in QUICK STOP ACTIVE) or ``quick_stop_s`` has passed since the master first saw the state
+    does it get DISABLE VOLTAGE; every other state gets DISABLE VOLTAGE (CiA 402 Fig. 23, Table 30).
+    """
+    if state == ENABLED:
+        return CW_QUICK_STOP
+    if state == QUICK_STOP and not (statusword & SW_TARGET_REACHED) and quick_stop_elapsed_s < quick_stop_s:
+        return CW_QUICK_STOP
+    return CW_DISABLE_VOLTAGE
 
 
 def drive_transition(state: str, controlword: int, fault_reset_edge: bool = False,

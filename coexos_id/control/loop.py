@@ -50,6 +50,7 @@ class LoopConfig:
     stop_on_fault: bool = True
     start_tolerance_rad: float = 0.1
     stop_s: float = 0.1
+    quick_stop_s: float = 0.2            # longest quick-stop ramp of the drives (0x6085/0x6087): wait for it
 
 
 class ControlLoop:
@@ -64,6 +65,8 @@ class ControlLoop:
         self.cpr = np.array([x.encoder_counts_per_rev for x in j], float)
         self.dirn = np.array([x.direction for x in j], float)
         self.zero = np.array([x.zero_offset_counts for x in j], float)
+        self.w_per_unit = np.array([x.rad_s_per_velocity_unit for x in j])
+        self.sensor_scale = np.array([x.sensor_nm_per_count for x in j])
         self.wait = profile.bus.feedback_wait_fraction * self.T
         self.rest_cycles = max(1, int(round(profile.safety.rest_check_s / self.T)))
         self.enable_cycles = max(1, int(round(profile.safety.enable_timeout_s / self.T)))
@@ -93,9 +96,11 @@ class ControlLoop:
     def run(self) -> RunResult:
         """Run the session's cycles.  The cyclic garbage collector is off meanwhile: a collection
         pauses whichever thread triggers it (milliseconds) and runs the callbacks other libraries
-        register (JAX has one) -- the loop allocates no reference cycles, the collector catches up after."""
+        register (JAX has one) -- the loop allocates no reference cycles, the collector catches up after.
+        No collection here: the master's heartbeat is already running, and a full collection (~100 ms
+        with the GIL held) would silence it for longer than the drives' consumer time; the session
+        collects and freezes the heap before the heartbeat starts (``realtime.quiet_heap``)."""
         was_enabled = gc.isenabled()
-        gc.collect()
         gc.disable()
         try:
             return self._run()
@@ -179,17 +184,29 @@ class ControlLoop:
             if why is not None:
                 safety.trip(Fault.ESTOP, k, why)
         q = cia402.counts_to_rad(fb.position_counts, self.cpr, self.dirn, self.zero)
-        w = cia402.counts_s_to_rad_s(fb.velocity_counts_s, self.cpr, self.dirn)
-        tau_s = cia402.permille_to_torque(fb.torque_permille, self.rated)
+        w = fb.velocity_counts_s * self.w_per_unit          # 0x606C in the profile's unit and side
+        tau_s = fb.torque_permille * self.sensor_scale       # the profile's torque sensor of each joint
         age = np.where(fb.rx_cycle.min(axis=1) < 0, k + 1, k - fb.rx_cycle.min(axis=1))
         # a drive that was just sent the fault-reset edge needs a moment; brakes hold meanwhile
         safety.check_feedback(k, q, w, age, fb.statusword,
                               check_status=not (st.phase == Phase.REST and k - st.grace_k < self.grace_cycles))
+        c_states = [cia402.state_of(int(sw)) for sw in fb.statusword]
+        self._check_states(st, c_states, k)
         d_m = None
         if self.m_per_count is not None and fb.draw_wire_cycle >= k - safety.stale_cycles:
             d_m = fb.draw_wire_counts * self.m_per_count
         return Cycle(tick=tick, late=late, fresh=fresh, t_fb=t_fb, now=now, statusword=fb.statusword,
-                     q=q, w=w, tau_s=tau_s, d_m=d_m, states=[cia402.state_of(int(sw)) for sw in fb.statusword])
+                     q=q, w=w, tau_s=tau_s, d_m=d_m, states=c_states)
+
+    def _check_states(self, st: "LoopState", states: list, k: int) -> None:
+        """A drive that quick-stops or faults on its own (0x6007 on a lost heartbeat, its own fault
+        reaction) is a fault in every phase, and in RUN so is any state but OPERATION ENABLED: the
+        loop must not keep sending enable operation to a drive that stopped."""
+        if st.phase in (Phase.FAULT, Phase.STOP, Phase.DONE):
+            return
+        for j, s in zip(names.ACTIVE_JOINTS, states):
+            if s in (cia402.QUICK_STOP, cia402.FAULT_REACTION) or (st.phase == Phase.RUN and s != cia402.ENABLED):
+                self.safety.trip(Fault.DRIVE_STOPPED, k, f"drive in {s} ({st.phase.name})", j)
 
     # -- the phases' rules ---------------------------------------------------------------------
     def _rest(self, st: "LoopState", c: "Cycle") -> None:
@@ -266,8 +283,9 @@ class ControlLoop:
         """Quick stop and zero torque, latched until an explicit reset with every cause gone."""
         k, cfg = st.k, self.cfg
         c.tau = _ZEROS5
-        st.cw = np.array([cia402.CW_QUICK_STOP if s == cia402.ENABLED else cia402.CW_DISABLE_VOLTAGE
-                          for s in c.states])
+        st.qs_k = np.where([s == cia402.QUICK_STOP for s in c.states], np.where(st.qs_k < 0, k, st.qs_k), -1)
+        st.cw = np.array([cia402.fault_controlword(s, int(sw), (k - qk) * self.T, cfg.quick_stop_s)
+                          for s, sw, qk in zip(c.states, c.statusword, st.qs_k)])
         if self._reset.is_set():
             self._reset.clear()
             clear = (not self.master.watchdog.check(c.now)
@@ -289,7 +307,7 @@ class ControlLoop:
         try:
             self.master.command(st.cw, cia402.torque_to_permille(c.out, self.rated))
             if k % self.hb_cycles == 0:
-                self.master.heartbeat()
+                self.master.heartbeat()          # lock-step only; in real time the periodic task sends it
         except can.CanError as e:
             safety.trip(Fault.SEND_ERROR, k, f"RPDO not sent: {e}")
         c.t_end = time.perf_counter()
@@ -342,6 +360,7 @@ class LoopState:
     reset_edge: bool = False             # send the fault-reset edge in this REST cycle
     grace_k: int = -10**9                # cycle of the last reset: status checks wait grace_cycles after it
     rest_terms: object = None            # the rest phase's latest model warm-up (compensation.Terms)
+    qs_k: np.ndarray = dataclasses.field(default_factory=lambda: np.full(5, -1))   # cycle QUICK STOP ACTIVE was first seen
 
 
 @dataclasses.dataclass

@@ -18,6 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from coexos_id.control import schedule
+from coexos_id.control.units import check_units
+from coexos_id.control.schedule import frame_bits, schedule_us  # noqa: F401 (re-exported)
 from coexos_id.fileio import read_toml
 from coexos_id.model import names
 
@@ -52,11 +55,31 @@ class JointProfile:
     slew_limit_nm_per_s: float
     kp_nm_per_rad: float
     kd_nm_s_per_rad: float
+    velocity_unit: str = "counts_s"   # unit of 0x606C: counts_s (of the encoder above), rpm, mrpm (0.001 rpm)
+    velocity_side: str = "output"     # output, or motor (0x606C x gear ratio)
+    torque_sensor: str = "torque_actual"   # torque_actual (0x6077), analog_input (drive object), node (own PDO)
+    torque_sensor_index: int = 0x6077      # analog_input: the drive's object mapped into TPDO1 (16 bit)
+    torque_sensor_subindex: int = 0
+    torque_sensor_nm_per_count: float = 0.0  # analog_input / node: output N*m per count
+    torque_sensor_cob_id: int = 0          # node: COB-ID of the sensor node's synchronous PDO
+    torque_sensor_byte: int = 0            # node: byte offset of this joint's INTEGER16 in that PDO
 
     @property
     def rated_torque_nm(self) -> float:
         """Output torque at 1000 per mille of target torque (0x6071) and torque actual (0x6077)."""
         return self.motor_rated_torque_nm * self.gear_ratio
+
+    @property
+    def rad_s_per_velocity_unit(self) -> float:
+        """Output joint velocity [rad/s] per unit of 0x606C, signed like the position (``direction``)."""
+        per_rev = {"counts_s": self.encoder_counts_per_rev, "rpm": 60.0, "mrpm": 60_000.0}[self.velocity_unit]
+        gear = self.gear_ratio if self.velocity_side == "motor" else 1.0
+        return self.direction * 2.0 * math.pi / (per_rev * gear)
+
+    @property
+    def sensor_nm_per_count(self) -> float:
+        """Output torque [N*m] per count of the configured torque sensor (0x6077: per mille of rated)."""
+        return self.rated_torque_nm * 1e-3 if self.torque_sensor == "torque_actual" else self.torque_sensor_nm_per_count
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,6 +196,11 @@ _JOINT = {"node_id": (int, 1, 127), "motor_rated_torque_nm": (_NUM, 1e-3, 100.0)
           "position_min_rad": (_NUM, -2 * math.pi, 2 * math.pi), "position_max_rad": (_NUM, -2 * math.pi, 2 * math.pi),
           "slew_limit_nm_per_s": (_NUM, 1.0, 1e5), "kp_nm_per_rad": (_NUM, 0.0, 2e4),
           "kd_nm_s_per_rad": (_NUM, 0.0, 2e3)}
+_JOINT_OPTIONAL = {f.name: f.default for f in dataclasses.fields(JointProfile) if f.default is not dataclasses.MISSING}
+_JOINT_SCHEMA = {**_JOINT, "velocity_unit": (str, None, None), "velocity_side": (str, None, None),
+                 "torque_sensor": (str, None, None), "torque_sensor_index": (int, 0x2000, 0x6FFF),
+                 "torque_sensor_subindex": (int, 0, 255), "torque_sensor_nm_per_count": (_NUM, 0.0, 10.0),
+                 "torque_sensor_cob_id": (int, 0, 0x7FF), "torque_sensor_byte": (int, 0, 6)}
 _MODE = {"friction_gain": (_NUM, 0.0, 1.0), "arm_support": (_NUM, 0.0, 1.0), "misalignment_gain": (_NUM, 0.0, 1.0),
          "tunnel_rad": (_NUM, 0.0, 1.0), "assist_gain": (_NUM, 0.0, 1.0),
          "viscous_nm_s_per_rad": (list, 0.0, 100.0)}
@@ -259,8 +287,8 @@ def load_profile(path: str | Path = DEFAULT_PROFILE, *, real_bus: bool = True) -
             problems.append(f"[joints] unknown joint {key!r} (joints are {', '.join(names.ACTIVE_JOINTS)})")
     joints = []
     for j in names.ACTIVE_JOINTS:
-        vals = _read_table(problems, doc, f"joints.{j}", _JOINT)
-        if len(vals) == len(_JOINT):
+        vals = _read_table(problems, doc, f"joints.{j}", _JOINT_SCHEMA, _JOINT_OPTIONAL)
+        if len(vals) == len(_JOINT_SCHEMA):
             joints.append(JointProfile(name=j, **vals))
     modes = {}
     modes_doc = doc.get("modes", {})
@@ -327,6 +355,7 @@ def _check_joints(problems: list[str], joints: list[JointProfile], wall: float) 
                             f"in models/coexos.xml")
         if 2 * wall >= j.position_max_rad - j.position_min_rad:
             problems.append(f"[{t}] the position range is narrower than twice [safety] virtual_wall_rad")
+        check_units(problems, t, j)
         if ids.count(j.node_id) > 1:
             problems.append(f"[{t}] node_id = {j.node_id} is used by another joint")
 
@@ -348,49 +377,9 @@ def _check_bus(problems, bus, joints, draw, est) -> None:
         problems.append(f"[estop] cob_id = 0x{est.cob_id:X} is reserved (NMT, SYNC/EMCY, SDO or heartbeat)")
 
 
-def frame_bits(n_bytes: int, stuffing: float) -> float:
-    """Bits on the wire of one CAN 2.0A data frame with ``n_bytes`` of data, incl. 3 bits of
-    interframe space, plus the expected stuffing (``stuffing`` x the stuffable bits)."""
-    stuffable = 34 + 8 * n_bytes
-    return 47 + 8 * n_bytes + stuffing * stuffable
-
-
-def schedule_us(profile: DeviceProfile) -> dict[str, float]:
-    """Duration of one cycle's traffic [us]: SYNC, every synchronous TPDO, compute, every RPDO.
-
-    The RPDOs of cycle k must reach the drives before SYNC k+1, and the controller can only start
-    computing when every TPDO is in, so the three add up.  Heartbeats (every ~10 ms) are averaged in.
-    """
-    from coexos_id.control import cia402
-    b = profile.bus
-    bit_us = 1e6 / b.bitrate
-    s = b.stuffing_allowance
-    tpdo_bytes = [cia402.pdo_bytes(m) for m in cia402.TPDO_MAPPING]
-    rpdo_bytes = [cia402.pdo_bytes(m) for m in cia402.RPDO_MAPPING]
-    n = len(profile.joints)
-    t_sync = frame_bits(0, s) * bit_us
-    t_tx = n * sum(frame_bits(k, s) for k in tpdo_bytes) * bit_us
-    if profile.draw_wire is not None:
-        t_tx += frame_bits(2 * len(cia402.DRAW_WIRE_CHANNELS), s) * bit_us
-    t_rx = n * sum(frame_bits(k, s) for k in rpdo_bytes) * bit_us
-    n_hb = n + 1 + (profile.draw_wire is not None)
-    t_hb = n_hb * frame_bits(1, s) * bit_us * (b.period_s / (b.drive_heartbeat_ms * 1e-3))
-    total = t_sync + t_tx + b.compute_budget_us + t_rx + t_hb
-    return {"sync_us": t_sync, "tpdo_us": t_tx, "compute_us": b.compute_budget_us, "rpdo_us": t_rx,
-            "heartbeat_us": t_hb, "total_us": total, "period_us": b.period_s * 1e6,
-            "load_percent": 100.0 * (total - b.compute_budget_us) / (b.period_s * 1e6)}
-
-
 def check_schedule(profile: DeviceProfile) -> dict[str, float]:
-    """Raise :class:`ProfileError` if one cycle's traffic does not fit the SYNC period."""
-    s = schedule_us(profile)
-    if s["total_us"] > s["period_us"]:
-        n = len(profile.joints)
-        fastest = 1e6 / s["total_us"]
-        raise ProfileError(
-            f"{profile.path}: [bus] sync_hz = {profile.bus.sync_hz:g}: one cycle needs {s['total_us']:.0f} us "
-            f"(SYNC {s['sync_us']:.0f} + {n} drives' TPDOs {s['tpdo_us']:.0f} + compute {s['compute_us']:.0f} + "
-            f"RPDOs {s['rpdo_us']:.0f} + heartbeats {s['heartbeat_us']:.0f}) at {profile.bus.bitrate / 1e3:g} kbit/s "
-            f"but the period is {s['period_us']:.0f} us; use sync_hz <= {math.floor(fastest):d} or put the drives "
-            f"on two buses")
-    return s
+    """Raise :class:`ProfileError` if one cycle's traffic does not fit the SYNC period (``schedule``)."""
+    try:
+        return schedule.check_schedule(profile)
+    except schedule.ScheduleError as e:
+        raise ProfileError(str(e)) from None

@@ -16,6 +16,7 @@ two-core machine three things decide whether a 2 ms cycle keeps its deadline:
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
 import sys
@@ -36,6 +37,22 @@ def freeze_heap() -> None:
     whenever allocations trigger one -- skip them.  ``gc.unfreeze`` undoes it."""
     gc.collect()
     gc.freeze()
+
+
+@contextlib.contextmanager
+def quiet_heap():
+    """For a session: :func:`freeze_heap`, then the collector off until the end (no automatic
+    collection either -- a generation-2 one would pause the master's heartbeat sender and the
+    receive thread), then unfrozen and re-enabled if it was.  Enter it before the heartbeat starts."""
+    was_enabled = gc.isenabled()
+    freeze_heap()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was_enabled:
+            gc.enable()
 
 
 def check_fifo_priority(priority: int) -> None:

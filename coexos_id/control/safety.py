@@ -44,6 +44,7 @@ class Fault(enum.Enum):
     ESTOP = "e-stop"
     OVERRUN = "control loop overrun"
     ENABLE = "drive did not enable"
+    DRIVE_STOPPED = "drive left its commanded state on its own (quick stop, 0x6007)"
     REST_MISMATCH = "torque sensors disagree with the model at rest"
     START_POSE = "not at the task's start pose"
 

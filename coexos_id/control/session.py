@@ -12,7 +12,6 @@ Everything that reads or writes files happens here, before and after the loop.  
 from __future__ import annotations
 
 import dataclasses
-import gc
 import json
 import time
 import uuid
@@ -137,7 +136,8 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
                                   stop_on_fault=cfg.stop_on_fault, lockstep_wait_s=cfg.lockstep_wait_s), estop=estop)
     close_problems: list[str] = []
     t_start = time.time()
-    realtime.freeze_heap()                       # no full collection (~80 ms, GIL held) during the session
+    heap = realtime.quiet_heap()                 # no collection (~80 ms, GIL held) from the first heartbeat on
+    heap.__enter__()
     try:
         master.connect()
         master.configure()
@@ -150,7 +150,7 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
         _close_device(device, child)
         if bus_log is not None:
             bus_log.close()
-        gc.unfreeze()
+        heap.__exit__(None, None, None)
         realtime.normal_priority()
     summary = _summary(cfg, profile, spec, result, close_problems, t_start, bus_log)
     if cfg.write_trial and cfg.bus_log:

@@ -26,8 +26,8 @@ import numpy as np
 from coexos_id.control import cia402
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.sim.drives import (
-    EMCY_HEARTBEAT,
     EMCY_OVERCURRENT,
+    EMCY_RPDO_TIMEOUT,
     EMCY_TEMPERATURE,
     SimDrawWire,
     SimDrive,
@@ -68,10 +68,11 @@ class SimDevice:
         self.draw = SimDrawWire(profile, self.network, sync_time) if profile.draw_wire is not None else None
         self.network.subscribe(cia402.NMT_COB_ID, self._guard(self._on_nmt))
         self.network.subscribe(cia402.SYNC_COB_ID, self._guard(self._on_sync))
-        self.network.subscribe(0x700 + profile.bus.master_node_id, self._guard(self._on_master_heartbeat))
+        own = {d.node.id for d in self.drives} | ({self.draw.node.id} if self.draw is not None else set())
+        for producer in sorted(set(range(1, 128)) - own):     # any node a drive's 0x1016 may name
+            self.network.subscribe(0x700 + producer, self._guard(self._on_heartbeat))
         self.sync_count = 0
-        self._master_seen: float | None = None
-        self._master_seen_sync: float | None = None
+        self._seen: dict[int, tuple[float, float]] = {}         # producer id -> (wall clock, SYNC time)
         self._fired: set[int] = set()
         self.injected: list[tuple[str, str | None, int]] = []    # (kind, joint, SYNC count when injected)
         self._estop_task = None
@@ -97,10 +98,8 @@ class SimDevice:
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
         self.network.connect()
-        for d in self.drives:
-            d.node.nmt.send_command(0x80)        # boot -> PRE-OPERATIONAL
-        if self.draw is not None:
-            self.draw.node.nmt.send_command(0x80)
+        for node in self._nodes():
+            self._boot(node, power_on=True)
         if self.profile.estop is not None and not self.sync_time:
             self._estop_task = self.network.send_periodic(self.profile.estop.cob_id, [0], self.estop_period_s)
         self._watch.start()
@@ -123,16 +122,39 @@ class SimDevice:
         self._watch.join(timeout=1.0)
 
     # -- callbacks -----------------------------------------------------------------------------
+    def _nodes(self) -> list:
+        return [d.node for d in self.drives] + ([self.draw.node] if self.draw is not None else [])
+
+    def _boot(self, node, power_on: bool = False) -> None:
+        """INITIALISATION -> PRE-OPERATIONAL with the boot-up frame (CiA 301: 0x700 + id, data 0x00).
+        At power-on it bypasses the injected bus faults: the device booted before their schedule."""
+        msg = can.Message(arbitration_id=0x700 + node.id, data=[0], is_extended_id=False)
+        (self.bus.inner if power_on else self.bus).send(msg)
+        node.nmt.send_command(0x80)
+
     def _on_nmt(self, can_id, data, timestamp):
+        """NMT: start adopts the PDO configuration; stop disables the drives; the resets restore the
+        defaults (node: everything; communication: 0x1000-0x1FFF) and boot again."""
         cmd, node_id = data[0], data[1]
-        if cmd != 0x01:
-            return
-        self._adopt_cycle_period()
+        if cmd == 0x01:
+            self._adopt_cycle_period()
         for d in self.drives:
-            if node_id in (0, d.node.id):
+            if node_id not in (0, d.node.id):
+                continue
+            if cmd == 0x01:
                 d.on_operational()
+            elif cmd == 0x02:
+                d.on_nmt_stopped()
+            elif cmd in (0x81, 0x82):
+                d.reset_application() if cmd == 0x81 else d.reset_communication()
+                d.node.nmt.stop_heartbeat()
+                self._boot(d.node)                # the heartbeat restarts with 0x1017's default
         if self.draw is not None and node_id in (0, self.draw.node.id):
-            self.draw.on_operational()
+            if cmd == 0x01:
+                self.draw.on_operational()
+            elif cmd in (0x81, 0x82):
+                self.draw.ready = False
+                self._boot(self.draw.node)
 
     def _adopt_cycle_period(self) -> None:
         """The master writes the SYNC period to 0x1006; the plant steps period / 1 ms per SYNC."""
@@ -149,25 +171,33 @@ class SimDevice:
         self.period, self.n_sub = us * 1e-6, n
         self.clock.period_s = self.period
 
-    def _on_master_heartbeat(self, can_id, data, timestamp):
-        self._master_seen = time.perf_counter()
-        self._master_seen_sync = self.clock.t_s
-
-    def _check_master(self, age_s: float, scale: float = 1.0) -> None:
+    def _on_heartbeat(self, can_id, data, timestamp):
+        producer = can_id - 0x700
+        self._seen[producer] = (time.perf_counter(), self.clock.t_s)
         for d in self.drives:
-            timeout_ms = d.consumer_timeout_ms           # 0x1016:1, kept by the drive on every write
-            if timeout_ms and age_s > scale * timeout_ms * 1e-3 and d.state not in (
-                    cia402.FAULT, cia402.SWITCH_ON_DISABLED):
-                d.fault(EMCY_HEARTBEAT)
+            if d.producer_id == producer:
+                d.hb_lost = False
+
+    def _check_master(self, now: float, which: int, scale: float = 1.0) -> None:
+        """Consumer heartbeat of every drive: the producer its 0x1016:1 names (monitored from its first
+        heartbeat on), silent beyond the timeout -> EMCY 0x8130 and the 0x6007 reaction, in any state."""
+        for d in self.drives:
+            seen = self._seen.get(d.producer_id)
+            if d.consumer_timeout_ms and seen is not None and now - seen[which] > scale * d.consumer_timeout_ms * 1e-3:
+                d.lost_master()
 
     def _watch_master(self):
-        """Consumer heartbeat (0x1016) of every drive: a silent master means quick stop -> fault.
-        On SYNC time the SYNC handler checks; this thread then only catches a master that stopped
-        sending SYNC altogether (at 100x the timeout: lock-step cycles may be slow on a loaded CPU)."""
+        """The drives' consumer heartbeat on the wall clock.  On SYNC time the SYNC handler checks;
+        this thread then only catches a master that stopped sending SYNC altogether (at 100x the
+        timeout: lock-step cycles may be slow on a loaded CPU)."""
+        scale = 100.0 if self.sync_time else 1.0
         while not self._stop.wait(0.002):
-            seen = self._master_seen
-            if seen is not None:
-                self._check_master(time.perf_counter() - seen, 100.0 if self.sync_time else 1.0)
+            self._check_master(time.perf_counter(), 0, scale)
+            for d in self.drives:               # RPDO deadline also when no SYNC comes (a hung master)
+                rp = d.node.rpdo[1]
+                if (d.rpdo_timer_ms and d.rpdo_age_s is not None and rp.timestamp and d.node.nmt.state == "OPERATIONAL"
+                        and time.time() - rp.timestamp > scale * d.rpdo_timer_ms * 1e-3):
+                    d.lost_master(EMCY_RPDO_TIMEOUT)
 
     def _inject(self, t: float) -> None:
         for k, f in enumerate(self.faults):
@@ -183,6 +213,8 @@ class SimDevice:
                 d.fault(EMCY_OVERCURRENT, emcy=f.value != 0)
             elif f.kind == "emcy":
                 self._drive(f.joint).node.emcy.send(int(f.value) if f.value else EMCY_TEMPERATURE, 0x08)
+            elif f.kind == "quick_stop":           # the drive stops on its own (a local input): no EMCY, no fault bit
+                self._drive(f.joint).apply_controlword(cia402.CW_QUICK_STOP)
             elif f.kind == "heartbeat_stop":
                 d = self._drive(f.joint)
                 d.node.nmt.stop_heartbeat()
@@ -195,8 +227,7 @@ class SimDevice:
 
     def _sync_time_services(self, t: float) -> None:
         """Heartbeats, the e-stop node and the master watchdog on SYNC time."""
-        nodes = [d.node for d in self.drives] + ([self.draw.node] if self.draw is not None else [])
-        for node in nodes:
+        for node in self._nodes():
             nmt = node.nmt
             if nmt.period_ms and not nmt.silent:
                 every = max(1, int(round(nmt.period_ms * 1e-3 / self.period)))
@@ -206,8 +237,7 @@ class SimDevice:
             every = max(1, int(round(self.estop_period_s / self.period)))
             if self.sync_count % every == 0:
                 self.network.send_message(self.profile.estop.cob_id, bytes([1 if self._estop_pressed else 0]))
-        if self._master_seen_sync is not None:
-            self._check_master(t - self._master_seen_sync)
+        self._check_master(t, 1)
 
     def _drive(self, joint: str) -> SimDrive:
         return self.drives[names.ACTIVE_JOINTS.index(joint)]
@@ -220,7 +250,7 @@ class SimDevice:
             self._sync_time_services(t)
         plant = self.plant
         for d in self.drives:
-            d.latch_rpdo()
+            d.latch_rpdo(self.period)
         if self.enabled_at is None and all(d.state == cia402.ENABLED for d in self.drives):
             self.enabled_at = t
         if (self.enabled_at is not None and plant.participant.start_step is None
@@ -229,7 +259,7 @@ class SimDevice:
             self.task_started_at = t
         q, w, tau_s = plant.q, plant.w, plant.sensor_reading()
         sample_all(self.drives, q, w, tau_s)
-        frames = [f for d in self.drives for f in d.tpdo_frames()]
+        frames = [f for d in self.drives for f in d.tpdo_frames(self.sync_count)]
         if self.draw is not None:
             frames += self.draw.tpdo_frames(plant.d_m)
         with self.network.send_lock:              # the TPDOs in one go, then the GIL to the bus's reader

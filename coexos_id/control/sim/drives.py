@@ -21,6 +21,8 @@ log = logging.getLogger(__name__)
 
 # EMCY error codes the emulated drives send (CiA 301 / 402)
 EMCY_OVERCURRENT, EMCY_TEMPERATURE, EMCY_HEARTBEAT, EMCY_PARAMETER = 0x2310, 0x4310, 0x8130, 0x6320
+EMCY_PDO_LENGTH = 0x8210            # PDO not processed due to length error
+EMCY_RPDO_TIMEOUT = 0x8250          # RPDO timeout (deadline monitoring, 0x1400:5 event timer)
 
 
 class _SyncTimeNmt(canopen.nmt.NmtSlave):
@@ -34,6 +36,7 @@ class _SyncTimeNmt(canopen.nmt.NmtSlave):
 
     def start_heartbeat(self, heartbeat_time_ms: int):
         self.period_ms = int(heartbeat_time_ms)
+        self.silent = False
 
     def stop_heartbeat(self):
         self.silent = True
@@ -48,119 +51,256 @@ def _sync_time_nmt(node: canopen.LocalNode) -> _SyncTimeNmt:
 
 
 class SimDrive:
-    """One CiA 402 drive: a canopen LocalNode with the drive's state machine, brake and sensors."""
+    """One CiA 402 drive: a canopen LocalNode with the drive's state machine, brake and sensors.
+
+    As strict as a real drive where a master could rely on it by mistake (issue 22): QUICK STOP
+    ACTIVE and FAULT REACTION ACTIVE last their ramp (``ramp_s``: the torque ramps to zero, the brake
+    stays released until it ends, statusword bit 10 once stopped); the quick-stop option 0x605A (1-4: then SWITCH
+    ON DISABLED, 5-8: stay) and the abort-connection option 0x6007 (0 nothing, 1 fault, 2 disable
+    voltage, 3 quick stop) are obeyed; 0x1001 / 0x603F hold the error; RPDOs count only in NMT
+    OPERATIONAL, and a short one is answered with EMCY 0x8210; 0x6071 and 0x6076 written by SDO apply.
+    """
 
     def __init__(self, joint, index: int, network: canopen.Network, eds: str, *, motor_rated_torque_nm=None,
-                 sync_time: bool = False):
+                 sync_time: bool = False, ramp_s: float = 0.05, torque_ramp_s: float = 0.0):
+        """``ramp_s``: how long QUICK STOP ACTIVE / FAULT REACTION ACTIVE last (the stop ramp);
+        ``torque_ramp_s``: the torque slope meanwhile (0: zero torque at once, a steep 0x6087)."""
         self.joint, self.index = joint, index
         self.node = canopen.LocalNode(joint.node_id, eds)
         if sync_time:
             _sync_time_nmt(self.node)
         network.add_node(self.node)
+        self.ramp_s, self.torque_ramp_s = ramp_s, torque_ramp_s
+        self.fault_cause = False
+        self.silent = False
+        self.spike_rad = 0.0
+        self.rated_mnm_default = int(round(1000 * (joint.motor_rated_torque_nm if motor_rated_torque_nm is None
+                                                   else motor_rated_torque_nm)))
+        self.position = self.velocity = 0
+        self.torque_pm = 0
+        self.reset_application()
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+
+    def reset_application(self) -> None:
+        """Power-on / NMT reset node: the drive's own state back to its defaults (the EDS's)."""
         self.state = cia402.SWITCH_ON_DISABLED
         self.mode = 0
         self.controlword = 0
         self.target = 0
-        self.fault_cause = False
-        self.silent = False
-        self.spike_rad = 0.0
-        self.rated_mnm = int(round(1000 * (joint.motor_rated_torque_nm if motor_rated_torque_nm is None
-                                           else motor_rated_torque_nm)))
+        self.rated_mnm = self.rated_mnm_default
         self.max_torque_pm = 1000
+        self.quick_stop_option = self._eds_default(cia402.QUICK_STOP_OPTION, 2)
+        self.abort_option = self._eds_default(cia402.ABORT_CONNECTION_OPTION, 1)
+        self.error_code = self.error_register = 0
+        self.ramp_left_s = 0.0
+        self.ramp_torque_nm = 0.0
+        self.reset_communication()
+
+    def reset_communication(self) -> None:
+        """NMT reset communication: 0x1000-0x1FFF back to the EDS's values, PDOs not adopted."""
+        for index in [i for i in self.node.data_store if 0x1000 <= i <= 0x1FFF]:
+            del self.node.data_store[index]
         self.ready = False
-        self.position = self.velocity = 0
-        self.torque_pm = 0
-        self.node.add_read_callback(self._on_read)
-        self.node.add_write_callback(self._on_write)
-        try:                                      # 0x1016:1 as the EDS has it, then as the master writes it
-            self.consumer_timeout_ms = int(self.node.sdo[cia402.CONSUMER_HEARTBEAT][1].raw) & 0xFFFF
-        except (KeyError, canopen.SdoAbortedError):
-            self.consumer_timeout_ms = 0
+        self.hb_lost = self.rpdo_lost = False
+        self.rpdo_timer_ms, self.rpdo_age_s = 0, None      # RPDO1 deadline monitoring (0x1400:5)
+        hb = self._eds_default((cia402.CONSUMER_HEARTBEAT, 1), 0)
+        self.producer_id, self.consumer_timeout_ms = (hb >> 16) & 0x7F, hb & 0xFFFF
+
+    def _eds_default(self, key, fallback: int) -> int:
+        index, sub = key if isinstance(key, tuple) else (key, None)
+        try:
+            var = self.node.object_dictionary[index]
+            return int((var[sub] if sub is not None else var).default or 0)
+        except (KeyError, TypeError):
+            return fallback
 
     @property
     def rated_nm(self) -> float:
         return self.rated_mnm * 1e-3 * self.joint.gear_ratio
 
     def statusword(self) -> int:
-        return cia402.STATUSWORD_OF[self.state] | 0x0200
+        stopped = self.state == cia402.QUICK_STOP and self.ramp_left_s <= 0
+        return cia402.STATUSWORD_OF[self.state] | 0x0200 | (cia402.SW_TARGET_REACHED if stopped else 0)
 
     def _on_read(self, index, subindex, od):
+        if index == cia402.GEAR_RATIO and subindex in (1, 2):      # the profile's gear, in 1/1000 revolutions
+            return int(round(self.joint.gear_ratio * 1000)) if subindex == 1 else 1000
         return {cia402.STATUSWORD: self.statusword(), cia402.MODES_DISPLAY: self.mode,
                 cia402.POSITION_ACTUAL: self.position, cia402.VELOCITY_ACTUAL: self.velocity,
-                cia402.TORQUE_ACTUAL: self.torque_pm, cia402.MOTOR_RATED_TORQUE: self.rated_mnm}.get(index)
+                cia402.TORQUE_ACTUAL: self.torque_pm, cia402.MOTOR_RATED_TORQUE: self.rated_mnm,
+                cia402.SI_UNIT_VELOCITY: cia402.SI_VELOCITY_OF.get(self.joint.velocity_unit, 0x00B50300),
+                cia402.ERROR_REGISTER: self.error_register, cia402.ERROR_CODE: self.error_code,
+                cia402.TARGET_TORQUE: self.target,
+                }.get(index, self.torque_pm if index == self.joint.torque_sensor_index else None)
 
     def _on_write(self, index, subindex, od, data):
+        value = int.from_bytes(data, "little", signed=index in (cia402.MODES_OF_OPERATION, cia402.TARGET_TORQUE,
+                                                                   cia402.QUICK_STOP_OPTION,
+                                                                   cia402.ABORT_CONNECTION_OPTION))
         if index == cia402.MODES_OF_OPERATION:
-            mode = int.from_bytes(data, "little", signed=True)
-            if mode not in (0, cia402.CST):
+            if value not in (0, cia402.CST):
                 raise canopen.SdoAbortedError(0x06090030)        # value range exceeded
-            self.mode = mode
+            self.mode = value
         elif index == cia402.CONTROLWORD:
-            self.apply_controlword(int.from_bytes(data, "little"))
+            self.apply_controlword(value)
+        elif index == cia402.TARGET_TORQUE:
+            self.target = value
         elif index == cia402.MAX_TORQUE:
-            self.max_torque_pm = int.from_bytes(data, "little")
+            self.max_torque_pm = value
+        elif index == cia402.QUICK_STOP_OPTION:
+            self.quick_stop_option = value
+        elif index == cia402.ABORT_CONNECTION_OPTION:
+            self.abort_option = value
         elif index == cia402.CONSUMER_HEARTBEAT and subindex == 1:
-            self.consumer_timeout_ms = int.from_bytes(data, "little") & 0xFFFF
+            self.producer_id, self.consumer_timeout_ms = (value >> 16) & 0x7F, value & 0xFFFF
+            self.hb_lost = False
         elif index == cia402.MOTOR_RATED_TORQUE:
-            raise canopen.SdoAbortedError(0x06010002)            # read only on this drive
+            self.rated_mnm = value
 
     def apply_controlword(self, cw: int) -> None:
         edge = bool(cw & 0x80) and not (self.controlword & 0x80)
         self.controlword = cw
-        new = cia402.drive_transition(self.state, cw, fault_reset_edge=edge, fault_cause=self.fault_cause)
+        old = self.state
+        new = cia402.drive_transition(old, cw, fault_reset_edge=edge, fault_cause=self.fault_cause)
+        if old == cia402.QUICK_STOP and (cw & 0x8F) == 0x0F and 5 <= self.quick_stop_option <= 8:
+            new = cia402.ENABLED                  # transition 16: only where the drive stays in quick stop
         if new == cia402.ENABLED and self.mode != cia402.CST:
-            new = self.state                      # refuses to enable without the torque mode set
+            new = old                             # refuses to enable without the torque mode set
+        if new == cia402.FAULT_REACTION or (old == cia402.FAULT_REACTION and self.ramp_left_s > 0):
+            new = cia402.FAULT_REACTION           # the fault reaction runs to its end whatever is commanded
+        if new == cia402.QUICK_STOP and old != cia402.QUICK_STOP:
+            self._start_ramp()
+        if old == cia402.FAULT and new == cia402.SWITCH_ON_DISABLED:
+            self.error_code = self.error_register = 0
+            self._emcy(0x0000, 0)                 # error reset
         self.state = new
 
-    def fault(self, code: int, emcy: bool = True) -> None:
-        if self.state not in (cia402.FAULT, cia402.FAULT_REACTION):
-            self.state = cia402.FAULT
-        if not emcy:
-            return
+    def _start_ramp(self) -> None:
+        self.ramp_torque_nm, self.ramp_left_s = self.torque_nm(), self.ramp_s
+
+    def _emcy(self, code: int, register: int) -> None:
         try:
-            self.node.emcy.send(code, 0x01)
+            self.node.emcy.send(code, register)
         except can.CanError:
             pass
+
+    def fault(self, code: int, emcy: bool = True) -> None:
+        """A fault of the drive: FAULT REACTION ACTIVE (its ramp) if the power stage is on, then FAULT."""
+        if self.state in (cia402.ENABLED, cia402.QUICK_STOP):
+            self._start_ramp()
+            self.state = cia402.FAULT_REACTION
+        elif self.state != cia402.FAULT_REACTION:
+            self.state = cia402.FAULT
+        self.error_code, self.error_register = code, self.error_register | 0x01 | (0x10 if code >> 12 == 8 else 0)
+        if emcy:
+            self._emcy(code, self.error_register)
+
+    def lost_master(self, code: int = EMCY_HEARTBEAT) -> None:
+        """The consumer heartbeat (0x1016) of the configured producer expired (EMCY 0x8130), or the
+        RPDO deadline (0x1400:5, EMCY 0x8250): the EMCY once per loss, then the abort-connection
+        option 0x6007 (0 nothing, 1 fault, 2 disable voltage, 3 quick stop)."""
+        if code == EMCY_HEARTBEAT and self.hb_lost or code == EMCY_RPDO_TIMEOUT and self.rpdo_lost:
+            return
+        if code == EMCY_HEARTBEAT:
+            self.hb_lost = True
+        else:
+            self.rpdo_lost = True
+        if self.abort_option == 1:
+            self.fault(code)
+            return
+        self._emcy(code, self.error_register | 0x10)
+        if self.abort_option == 2 and self.state not in (cia402.FAULT, cia402.FAULT_REACTION):
+            self.state = cia402.SWITCH_ON_DISABLED
+        elif self.abort_option == 3:
+            self.apply_controlword(cia402.CW_QUICK_STOP)
+
+    def on_nmt_stopped(self) -> None:
+        """NMT STOPPED: no PDOs any more, so the power stage goes off (disable voltage)."""
+        if self.state not in (cia402.FAULT, cia402.FAULT_REACTION):
+            self.state = cia402.SWITCH_ON_DISABLED
 
     def on_operational(self) -> None:
         """NMT start: adopt the PDO configuration the master wrote."""
         try:
             self.node.tpdo.read()
             self.node.rpdo.read()
-            cia402.check_layout(self.node.tpdo[1], cia402.TPDO_MAPPING[0], cia402.TPDO1)
-            cia402.check_layout(self.node.tpdo[2], cia402.TPDO_MAPPING[1], cia402.TPDO2)
+            mapping = cia402.tpdo_mapping(self.joint)
+            cia402.check_layout(self.node.tpdo[1], mapping[0], cia402.TPDO1)
+            cia402.check_layout(self.node.tpdo[2], mapping[1], cia402.TPDO2)
             cia402.check_layout(self.node.rpdo[1], cia402.RPDO_MAPPING[0], cia402.RPDO1)
+            self.rpdo_timer_ms, self.rpdo_age_s = self._rpdo_event_timer_ms(), None
             self.ready = True
         except (ValueError, KeyError) as e:
             log.warning("drive %s: unexpected PDO mapping (%s)", self.joint.name, e)
             self.ready = False
             self.fault(EMCY_PARAMETER)
 
-    def latch_rpdo(self) -> None:
+    def _rpdo_event_timer_ms(self) -> int:
+        """RPDO1's 0x1400:5 (canopen's ``PdoMap.read`` reads it only for event-driven PDOs)."""
+        try:
+            return int(self.node.sdo[0x1400][5].raw)
+        except (KeyError, canopen.SdoAbortedError):
+            return 0
+
+    def latch_rpdo(self, period_s: float = 0.0) -> None:
+        """At SYNC: the RPDO received since the last one (NMT OPERATIONAL only), then ``period_s`` of
+        the quick-stop / fault-reaction ramp."""
         rp = self.node.rpdo[1]
         if rp.is_received:
             rp.is_received = False
-            cw, self.target = cia402.RPDO1.unpack_from(rp.data)
-            if cw != self.controlword or cw & 0x80:
-                self.apply_controlword(cw)
-        if self.state == cia402.QUICK_STOP:       # quick stop option 2: stop, then SWITCH ON DISABLED
-            self.state = cia402.SWITCH_ON_DISABLED
+            data = bytes(rp.data)
+            if self.node.nmt.state != "OPERATIONAL" or not self.ready or not rp.enabled:
+                pass                              # a PDO outside OPERATIONAL (or disabled) is not processed
+            elif len(data) < cia402.RPDO1.size:
+                self._emcy(EMCY_PDO_LENGTH, self.error_register | 0x10)
+            else:
+                cw, self.target = cia402.RPDO1.unpack_from(data)
+                self.rpdo_age_s, self.rpdo_lost = 0.0, False
+                if cw != self.controlword or cw & 0x80:
+                    self.apply_controlword(cw)
+        elif self.rpdo_age_s is not None and self.node.nmt.state == "OPERATIONAL":
+            self.rpdo_age_s += period_s         # monitored from the first RPDO on, on SYNC time
+            if self.rpdo_timer_ms and self.rpdo_age_s > self.rpdo_timer_ms * 1e-3:
+                self.lost_master(EMCY_RPDO_TIMEOUT)
+        if self.state in (cia402.QUICK_STOP, cia402.FAULT_REACTION) and self.ramp_left_s > 0:
+            self.ramp_left_s = max(0.0, self.ramp_left_s - period_s)
+            if self.ramp_left_s <= 0 and self.state == cia402.FAULT_REACTION:
+                self.state = cia402.FAULT
+            elif self.ramp_left_s <= 0 and self.quick_stop_option in (1, 2, 3, 4):
+                self.state = cia402.SWITCH_ON_DISABLED
 
     def torque_nm(self) -> float:
-        if self.state != cia402.ENABLED or self.mode != cia402.CST:
+        if self.mode != cia402.CST:
+            return 0.0
+        if self.state in (cia402.QUICK_STOP, cia402.FAULT_REACTION):    # torque slope down to zero
+            elapsed = self.ramp_s - self.ramp_left_s
+            return self.ramp_torque_nm * max(0.0, 1.0 - elapsed / self.torque_ramp_s) if self.torque_ramp_s > 0 else 0.0
+        if self.state != cia402.ENABLED:
             return 0.0
         pm = max(-self.max_torque_pm, min(self.max_torque_pm, self.target))
         return pm * 1e-3 * self.rated_nm
 
     def braked(self) -> bool:
-        return self.state != cia402.ENABLED
+        """The brake holds unless the power stage is on: OPERATION ENABLED, or a stop ramp running."""
+        ramping = self.state in (cia402.QUICK_STOP, cia402.FAULT_REACTION) and self.ramp_left_s > 0
+        return not (self.state == cia402.ENABLED or ramping)
 
-    def tpdo_frames(self) -> list[tuple[int, bytes]]:
-        """``[(COB-ID, data)]`` of the drive's TPDOs for this SYNC (none unless it is OPERATIONAL)."""
+    def tpdo_frames(self, sync_count: int = 1) -> list[tuple[int, bytes]]:
+        """``[(COB-ID, data)]`` of the drive's TPDOs for this SYNC: none unless NMT OPERATIONAL, each
+        only if enabled (COB-ID bit 31 clear) and synchronous (transmission type 1-240: every n-th
+        SYNC; 0: acyclic, sent here too), on the COB-ID configured in its communication parameter."""
         if self.silent or not self.ready or self.node.nmt.state != "OPERATIONAL":
             return []
-        return [(0x180 + self.node.id, cia402.TPDO1.pack(self.statusword(), self.torque_pm)),
-                (0x280 + self.node.id, cia402.TPDO2.pack(self.position, self.velocity))]
+        payloads = (cia402.TPDO1.pack(self.statusword(), self.torque_pm),
+                    cia402.TPDO2.pack(self.position, self.velocity))
+        out = []
+        for k, data in enumerate(payloads, start=1):
+            m = self.node.tpdo[k]
+            tt = m.trans_type if m.trans_type is not None else 1
+            if m.enabled and tt <= 240 and (tt == 0 or sync_count % tt == 0):
+                out.append((m.cob_id, data))
+        return out
 
 
 def sample_all(drives: list[SimDrive], q, w, tau_sensor) -> None:
@@ -172,8 +312,11 @@ def sample_all(drives: list[SimDrive], q, w, tau_sensor) -> None:
     zero = np.array([d.joint.zero_offset_counts for d in drives], float)
     spike = np.array([d.spike_rad for d in drives])
     pos = cia402.rad_to_counts(np.asarray(q, float) + spike, cpr, dirn, zero).tolist()
-    vel = cia402.rad_s_to_counts_s(w, cpr, dirn).tolist()
-    tq = cia402.torque_to_permille(tau_sensor, [d.rated_nm for d in drives]).tolist()
+    per_unit = np.array([d.joint.rad_s_per_velocity_unit for d in drives])     # the profile's unit and side
+    vel = np.clip(np.rint(np.asarray(w, float) / per_unit), -2**31, 2**31 - 1).astype(np.int64).tolist()
+    # the torque sensor in the units of the object it is wired to (0x6077 per mille, or the analog input)
+    per_count = np.array([d.joint.sensor_nm_per_count for d in drives])
+    tq = np.clip(np.rint(np.asarray(tau_sensor, float) / per_count), -32768, 32767).astype(np.int64).tolist()
     for d, p, v, t in zip(drives, pos, vel, tq):
         d.position, d.velocity, d.torque_pm, d.spike_rad = p, v, t, 0.0
 

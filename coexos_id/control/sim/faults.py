@@ -6,7 +6,8 @@ Faults (T in seconds of SYNC time)
     EMCY 0x2310; ``emcy@T:R2`` an EMCY alone (``drive_fault@T:R2=0``: the fault without EMCY);
     ``heartbeat_stop@T:R4``; ``encoder_spike@T:R2[=RAD]`` one position sample off by RAD (0.2);
     ``bus_off@T`` (master side) sends fail and a bus-off error frame arrives; ``estop@T`` the e-stop
-    node reports pressed.  python-can's virtual interface never loses or delays frames, so the bus
+    node reports pressed; ``quick_stop@T:R2`` the drive quick-stops on its own (no EMCY, no fault
+    bit: a local quick-stop input, or 0x6007 = 3 without the EMCY).  python-can's virtual interface never loses or delays frames, so the bus
     faults are done in :class:`FaultyBus`; the node faults by the device (``device.SimDevice``).
 """
 
@@ -24,7 +25,8 @@ import can
 from coexos_id.control import cia402
 from coexos_id.model import names
 
-FAULT_KINDS = ("frame_loss", "delay", "drive_fault", "emcy", "heartbeat_stop", "encoder_spike", "bus_off", "estop")
+FAULT_KINDS = ("frame_loss", "delay", "drive_fault", "emcy", "heartbeat_stop", "encoder_spike", "bus_off", "estop",
+               "quick_stop")
 MASTER_SIDE = ("bus_off",)
 
 
@@ -55,7 +57,7 @@ class FaultSpec:
         if kind not in FAULT_KINDS:
             raise ValueError(f"fault {text!r}: unknown kind {kind!r} (kinds: {', '.join(FAULT_KINDS)})")
         joint = value = None
-        if kind in ("drive_fault", "emcy", "heartbeat_stop", "encoder_spike"):
+        if kind in ("drive_fault", "emcy", "heartbeat_stop", "encoder_spike", "quick_stop"):
             if arg is None:
                 raise ValueError(f"fault {text!r}: {kind} needs a joint, e.g. {kind}@{t:g}:R2")
             joint, _, v = arg.partition("=")
