@@ -58,13 +58,55 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], None], *, fsyn
     return path
 
 
+class NonFiniteError(ValueError):
+    """A document holds NaN or an infinity, which JSON cannot hold; the message names the field."""
+
+
+def non_finite_fields(doc, where: str = "") -> list[str]:
+    """The paths (``trials[0].plane_deg``) of every NaN or infinite number in ``doc``."""
+    if isinstance(doc, float):
+        return [] if math.isfinite(doc) else [where or "(the document)"]
+    if isinstance(doc, dict):
+        return [f for k, v in doc.items() for f in non_finite_fields(v, f"{where}.{k}" if where else str(k))]
+    if isinstance(doc, (list, tuple)):
+        return [f for i, v in enumerate(doc) for f in non_finite_fields(v, f"{where}[{i}]")]
+    if hasattr(doc, "dtype") and hasattr(doc, "tolist"):          # NumPy scalars and arrays
+        return non_finite_fields(doc.tolist(), where)
+    return []
+
+
+def nulls_for_non_finite(doc):
+    """``doc`` with every NaN or infinity replaced by ``None`` (JSON null): for metadata whose statistics
+    may be undefined (an empty stream's median), where null is the honest value and NaN unreadable."""
+    if isinstance(doc, float):
+        return doc if math.isfinite(doc) else None
+    if isinstance(doc, dict):
+        return {k: nulls_for_non_finite(v) for k, v in doc.items()}
+    if isinstance(doc, (list, tuple)):
+        return [nulls_for_non_finite(v) for v in doc]
+    if hasattr(doc, "dtype") and hasattr(doc, "tolist"):
+        return nulls_for_non_finite(doc.tolist())
+    return doc
+
+
+def dumps_json(doc, source: str, **kw) -> str:
+    """``json.dumps(doc)`` refusing NaN and infinities (:class:`NonFiniteError` naming ``source`` and the field)."""
+    bad = non_finite_fields(doc)
+    if bad:
+        more = f" (+{len(bad) - 5} more)" if len(bad) > 5 else ""
+        raise NonFiniteError(f"{source}: refusing to write non-finite number(s) (NaN or infinity) in "
+                             f"{', '.join(bad[:5])}{more}; nothing was written -- give finite values")
+    return json.dumps(doc, allow_nan=False, **kw)
+
+
 def write_json_atomic(path: str | os.PathLike, doc: dict, *, fsync: bool = False) -> Path:
-    """Write ``doc`` as indented JSON (with a final newline) through :func:`write_atomic`."""
-    def write(tmp: Path) -> None:
-        with open(tmp, "w") as f:
-            json.dump(doc, f, indent=2)
-            f.write("\n")
-    return write_atomic(path, write, fsync=fsync)
+    """Write ``doc`` as indented JSON (with a final newline) through :func:`write_atomic`.
+
+    NaN and infinities are refused before anything is written (:class:`NonFiniteError`): JSON
+    cannot hold them, and a file with them is unreadable to every later command.
+    """
+    text = dumps_json(doc, str(path), indent=2) + "\n"
+    return write_atomic(path, lambda tmp: Path(tmp).write_text(text), fsync=fsync)
 
 
 # ---------------------------------------------------------------------------

@@ -606,3 +606,79 @@ def test_damaged_csv_exports_are_refused_with_a_message(tmp_path, data):
         assert str(e)
     else:
         assert datasets.validate(root / "ds") == []
+
+
+def _import_argv(tmp_path, *extra):
+    write_lab_export(tmp_path, 0.0, with_sync=False)
+    return ["import-csv", str(tmp_path / "export.csv"), "--mapping", str(tmp_path / "map.toml"),
+            "--dataset", str(tmp_path / "ds"), "--trial-id", "P01_II", "--participant", "P01", "--experiment", "II",
+            "--side", "right", "--sex", "male", "--height", "1.77", "--weight", "72", "--l0", "0.18", *extra]
+
+
+@pytest.mark.parametrize("plane, words", [("nan", "not a finite number"), ("inf", "not a finite number"),
+                                          ("500", "outside -30..135"), ("-31", "outside -30..135")])
+def test_import_csv_refuses_an_impossible_plane_and_writes_nothing(tmp_path, capsys, plane, words):
+    """`--plane nan` used to write "plane_deg": NaN into manifest.json, unreadable to every later command."""
+    with pytest.raises(SystemExit) as e:                       # a usage error: argparse's one line, exit 2
+        cli.main(_import_argv(tmp_path, "--plane", plane))
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--plane" in err and words in err and "Traceback" not in err
+    assert not (tmp_path / "ds").exists()
+
+
+def test_manifest_writer_refuses_what_validate_rejects(tmp_path):
+    """The library path (no command line): the manifest is checked before the trial file is written."""
+    write_lab_export(tmp_path, 0.0, with_sync=False)
+    part = schema.ParticipantInfo("P01", "right", "male", 1.77, 72.0, 0.18)
+    for plane in (float("nan"), 500.0):
+        spec = protocol.experiment("II", plane)
+        req = csv_import.ImportRequest(tmp_path / "ds", "T", "P01", spec, part)
+        with pytest.raises(DatasetError, match="plane_deg"):
+            csv_import.import_csv(tmp_path / "export.csv", tmp_path / "map.toml", req)
+        assert not (tmp_path / "ds").exists()
+
+
+def test_import_csv_refuses_a_duplicated_mapped_column(tmp_path, capsys):
+    argv = _import_argv(tmp_path)
+    csv = tmp_path / "export.csv"
+    lines = csv.read_text().splitlines()
+    cols = lines[1].split(";")                                 # the header, under the banner line
+    cols[-1] = cols[1]                                         # the last column's header repeats the second's
+    lines[1] = ";".join(cols)
+    csv.write_text("\n".join(lines) + "\n")
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "more than once" in err and repr(cols[1]) in err and not (tmp_path / "ds").exists()
+
+
+@pytest.mark.parametrize("rows", [0, 1])
+def test_plot_of_a_trial_without_rows_is_a_clear_error(tmp_path, capsys, rows):
+    f = tmp_path / "t.parquet"
+    trialio.write_trial(f, {c: np.zeros(rows) for c in trialio.REQUIRED}, {})
+    assert cli.main(["plot", str(f), "--out", str(tmp_path / "t.png")]) == 2
+    err = capsys.readouterr().err
+    assert "a plot needs at least 2" in err and str(f) in err and not (tmp_path / "t.png").exists()
+
+
+def test_trial_metadata_holds_undefined_statistics_as_null(tmp_path):
+    f = tmp_path / "t.parquet"
+    trialio.write_trial(f, {c: np.zeros(3) for c in trialio.REQUIRED}, {"stats": {"median_s": float("nan")}})
+    assert trialio.read_trial(f)[1]["stats"] == {"median_s": None}
+
+
+def test_simulate_cohort_overwrite_replaces_only_its_own_output(tmp_path, capsys):
+    """--overwrite never removes a dataset that simulate-cohort did not write (recognised by its manifest)."""
+    from coexos_id.data import cohort
+    ds = tmp_path / "out" / "dataset"
+    ds.mkdir(parents=True)
+    mine = json.dumps({"format": "coexos-id/dataset", "version": 1, "description": "my lab's data",
+                       "participants": [], "trials": []})
+    (ds / "manifest.json").write_text(mine)
+    argv = ["simulate-cohort", "--participants", "1", "--seed", "0", "--out", str(tmp_path / "out"), "--overwrite"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "not written by coexos-id simulate-cohort" in err and "nothing was changed" in err
+    assert (ds / "manifest.json").read_text() == mine and sorted(p.name for p in ds.iterdir()) == ["manifest.json"]
+    (ds / "manifest.json").write_text(json.dumps({"description": "made by `coexos-id simulate-cohort --seed 0`"}))
+    assert cohort.written_by_cohort(ds) and not cohort.written_by_cohort(tmp_path / "out" / "truth.json")

@@ -106,3 +106,23 @@ def test_check_table_reports_every_problem_at_once():
     assert problems[0] == "[fit] unknown key(s) ['other', 'typo']; known: " + str(sorted(f.name for f in dataclasses.fields(Table)))
     assert not fileio.check_table([1, 2], Table, "fit")[0] and fileio.check_table([1, 2], Table, "fit")[1] == [
         "[fit] must be a table"]
+
+
+@pytest.mark.parametrize("doc, field", [
+    ({"a": float("nan")}, "a"), ({"trials": [{"plane_deg": 1.0}, {"plane_deg": float("inf")}]}, "trials[1].plane_deg"),
+    ({"x": {"y": [0.0, -float("inf")]}}, "x.y[1]")])
+def test_json_writer_refuses_non_finite_numbers_and_keeps_the_old_file(tmp_path, doc, field):
+    path = tmp_path / "m.json"
+    path.write_text('{"old": 1}\n')
+    with pytest.raises(fileio.NonFiniteError, match=rf"{path}: .*non-finite.* {field.replace('[', '.').replace(']', '.')}"):
+        fileio.write_json_atomic(path, doc)
+    assert path.read_text() == '{"old": 1}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json"]          # no temporary file left
+    with pytest.raises(fileio.NonFiniteError):
+        fileio.dumps_json(doc, "metadata")
+
+
+def test_json_writer_writes_finite_documents_and_nulls_are_a_choice(tmp_path):
+    path = fileio.write_json_atomic(tmp_path / "ok.json", {"a": [1, 2.5, None], "b": "x"})
+    assert path.read_text().endswith("\n") and '"a"' in path.read_text()
+    assert fileio.nulls_for_non_finite({"a": [float("nan"), 1.0]}) == {"a": [None, 1.0]}

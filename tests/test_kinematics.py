@@ -78,3 +78,35 @@ def test_cli_rejects_bad_range():
     r = subprocess.run([sys.executable, "-m", "coexos_id.cli", "kinematics", "--phi", "0:120"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "START:STOP:STEP" in r.stderr
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--phi", "0:1e5:1"], "100001 angles"),            # was a traceback
+    (["--d0", "-1000"], "--d0: -1000 is outside"),      # printed NaN rows with exit 0
+    (["--l0", "0"], "--l0: 0 is outside"), (["--l0", "-180"], "--l0: -180 is outside"),
+    (["--phi", "0:400:100"], "phi = 200 deg is outside"), (["--phi0", "1e9"], "--phi0: 1e9 is outside"),
+    (["--l2", "20"], "cannot close"), (["--phi", "nan:1:1"], "finite"), (["--l0", "nan"], "not a finite number"),
+])
+def test_cli_refuses_impossible_inputs_in_one_line(args, words, capsys):
+    from coexos_id.cli import main as cli
+    try:
+        rc = cli.main(["kinematics", *args])
+    except SystemExit as e:                       # a usage error (argparse)
+        rc = e.code
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_accepts_negative_ranges_without_an_equals_sign(capsys):
+    from coexos_id.cli import main as cli
+    assert cli.main(["kinematics", "--phi", "-50:0:25"]) == 0
+    rows = capsys.readouterr().out.strip().splitlines()[1:]
+    assert [float(r.split(",")[0]) for r in rows] == [-50.0, -25.0, 0.0]
+
+
+def test_table_refuses_inputs_where_the_mechanism_cannot_close():
+    with pytest.raises(ValueError, match="cannot close"):
+        k.kinematics_table(np.array([0.0, 90.0]), d0_mm=300.0)
+    with pytest.raises(ValueError, match="l0 = 0 mm is outside"):
+        k.kinematics_table(np.array([0.0]), l0_mm=0.0)

@@ -247,3 +247,37 @@ def test_plot_sweep_writes_sensitivities(reference, workdir, capsys):
     assert float(rows["I.force_upper_arm_peak_n"][0]) == pytest.approx(1.0)
     assert cli.main(["plot-sweep", str(workdir / "one"), "--out", str(plots)]) == 2        # no overwrite
     assert "exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("mode", ["--overwrite", "--resume", None])
+def test_a_folder_that_is_not_a_sweep_is_never_cleared(tmp_path, capsys, mode):
+    """`sweep CONFIG --out <a dataset>`: refused in every mode; the dataset's manifest.json survives."""
+    ds = tmp_path / "ds"
+    (ds / "trials").mkdir(parents=True)
+    manifest = json.dumps({"format": "coexos-id/dataset", "version": 1, "participants": [], "trials": []})
+    (ds / "manifest.json").write_text(manifest)
+    (ds / "trials" / "t.parquet").write_bytes(b"PAR1")
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(CONFIG)
+    before = sorted(p.relative_to(ds) for p in ds.rglob("*"))
+    assert cli.main(["sweep", str(cfg), "--out", str(ds)] + ([mode] if mode else [])) == 2
+    err = capsys.readouterr().err
+    assert "not a sweep's folder" in err and "manifest.json" in err and "Traceback" not in err
+    assert (ds / "manifest.json").read_text() == manifest
+    assert sorted(p.relative_to(ds) for p in ds.rglob("*")) == before
+    with pytest.raises(SweepConfigError, match="nothing was removed"):
+        files.clear(ds)
+    assert (ds / "manifest.json").read_text() == manifest
+
+
+def test_a_sweep_folder_is_recognised_by_its_manifest(tmp_path):
+    out = tmp_path / "s"
+    out.mkdir()
+    assert files.foreign_contents(out) == [] and not files.is_sweep(out)
+    (out / ".manifest.json.abc.tmp").write_text("{")            # what a kill leaves
+    assert files.foreign_contents(out) == []
+    (out / "manifest.json").write_text(json.dumps({"format": files.FORMAT}))
+    (out / "results.parquet").write_bytes(b"")
+    assert files.is_sweep(out) and files.foreign_contents(out) == []
+    files.clear(out)
+    assert not (out / "manifest.json").exists() and not (out / "results.parquet").exists()

@@ -11,17 +11,22 @@ import numpy as np
 from coexos_id.cli.trial_options import add_trial_arguments, trial_from_args
 
 
+MAX_ANGLES = 100_000
+
+
 def _range(text: str) -> np.ndarray:
-    from coexos_id.cli.errors import UserError
+    """``START:STOP:STEP`` [deg] -> the angles (argparse type; bad text is a usage error naming --phi)."""
     try:
         start, stop, step = (float(x) for x in text.split(":"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected START:STOP:STEP in degrees, got {text!r}") from None
+    if not all(np.isfinite((start, stop, step))):
+        raise argparse.ArgumentTypeError(f"START, STOP and STEP must be finite numbers, got {text!r}")
     if step <= 0 or stop < start:
         raise argparse.ArgumentTypeError(f"need STEP > 0 and STOP >= START, got {text!r}")
     n = int(np.floor((stop - start) / step + 1e-9)) + 1
-    if n > 100000:
-        raise UserError(f"{n} angles requested; use a larger STEP")
+    if n > MAX_ANGLES:
+        raise argparse.ArgumentTypeError(f"{text!r} gives {n} angles (at most {MAX_ANGLES}); use a larger STEP")
     return start + step * np.arange(n)
 
 
@@ -36,43 +41,66 @@ def add_backend_argument(p: argparse.ArgumentParser) -> None:
 def register(sub) -> None:
     from coexos_id.model import kinematics as k
 
-    p = sub.add_parser("kinematics", help="paper Eqs. 5-8: GH centre and passive displacements as CSV")
+    from coexos_id.cli.argtypes import number
+
+    p = sub.add_parser("kinematics", help="paper Eqs. 5-8: GH centre and passive displacements as CSV",
+                       description="Print the paper's kinematics (Eqs. 5-8) as CSV on stdout: the GH centre "
+                                   "(x0, y0, z0) and the passive displacements d1-d3 [mm] against the "
+                                   "elevation angle phi [deg]. Negative angles: --phi -30:0:10 works.")
     p.add_argument("--phi", type=_range, default=_range("0:120:5"), metavar="START:STOP:STEP",
-                   help="elevation angles [deg] (default 0:120:5)")
-    p.add_argument("--l0", type=float, default=k.L0_MM, metavar="MM", help="initial |SG| [mm] (default 180)")
-    p.add_argument("--d0", type=float, default=k.D0_MM, metavar="MM", help="R2 above the GH [mm] (default 30)")
-    p.add_argument("--l2", type=float, default=k.L2_MM, metavar="MM", help="GH to upper-arm rotation [mm] (150)")
-    p.add_argument("--phi0", type=float, default=k.PHI0_DEG, metavar="DEG", help="initial angle of Eq. 8 (0)")
+                   help=f"elevation angles [deg], within {k.PHI_RANGE_DEG[0]:g}..{k.PHI_RANGE_DEG[1]:g} "
+                        f"(default 0:120:5)")
+    p.add_argument("--l0", type=number("mm", lo=k.L0_RANGE_MM[0], hi=k.L0_RANGE_MM[1]), default=k.L0_MM,
+                   metavar="MM", help="initial |SG| [mm] (default %(default)g)")
+    p.add_argument("--d0", type=number("mm", lo=k.D0_RANGE_MM[0], hi=k.D0_RANGE_MM[1]), default=k.D0_MM,
+                   metavar="MM", help="R2 above the GH [mm] (default %(default)g)")
+    p.add_argument("--l2", type=number("mm", lo=k.L2_RANGE_MM[0], hi=k.L2_RANGE_MM[1]), default=k.L2_MM,
+                   metavar="MM", help="GH to upper-arm rotation [mm] (default %(default)g)")
+    p.add_argument("--phi0", type=number("deg", lo=k.PHI_RANGE_DEG[0], hi=k.PHI_RANGE_DEG[1]), default=k.PHI0_DEG,
+                   metavar="DEG", help="initial angle of Eq. 8 [deg] (default %(default)g)")
     p.add_argument("--reading", choices=k.READINGS, default=k.READING_SIGN_CORRECTED,
-                   help="reading of Eq. 7's ground link (see coexos_id/model/kinematics.py)")
+                   help="reading of Eq. 7's ground link (default %(default)s; see coexos_id/model/kinematics.py)")
     p.set_defaults(run=run_kinematics)
 
-    p = sub.add_parser("params", help="write or list the default parameter set")
+    p = sub.add_parser("params", help="write or list the default parameter set, or check a parameter file",
+                       description="Write a complete parameter file of the defaults (to edit), list every "
+                                   "parameter with its unit, or check a parameter file (every problem at once).")
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--defaults", type=Path, metavar="FILE.json", help="write the default parameters")
+    g.add_argument("--defaults", type=Path, metavar="FILE.json", help="write the default parameters to FILE.json")
     g.add_argument("--list", action="store_true", help="print every parameter name with its unit")
     g.add_argument("--check", type=Path, metavar="FILE.json", help="validate a parameter file")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="with --defaults: replace FILE.json if it exists")
     p.set_defaults(run=run_params)
 
-    p = sub.add_parser("simulate", help="simulate one trial of the paper's protocol and write it")
+    p = sub.add_parser("simulate", help="simulate one trial of the paper's protocol and write it",
+                       description="Simulate one trial of the paper's protocol (Experiments I-IV) with the "
+                                   "default or given parameters and write it as a trial file (Parquet).")
     add_trial_arguments(p)
     p.add_argument("--x64", action="store_true", help="simulate in float64 (MJX; the native engine always is)")
     add_backend_argument(p)
-    p.add_argument("--out", type=Path, required=True, metavar="TRIAL.parquet")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--out", type=Path, required=True, metavar="TRIAL.parquet", help="the trial file to write")
+    p.add_argument("--overwrite", action="store_true", help="replace TRIAL.parquet if it exists")
     p.set_defaults(run=run_simulate)
 
-    p = sub.add_parser("demo", help="end-to-end run on the bundled data: fit a participant, report, control")
-    p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR")
+    p = sub.add_parser("demo", help="end-to-end run on the bundled data: fit a participant, report, control",
+                       description="Fit a bundled participant as a new patient, write the report, run the "
+                                   "compensation controller against the simulated device, and print fitted "
+                                   "values against the truth.")
+    p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR",
+                   help="folder for everything written (default %(default)s)")
     p.add_argument("--participant", default=None, metavar="ID", help="bundled participant to fit (default: first)")
-    p.add_argument("--control-seconds", type=float, default=10.0)
+    p.add_argument("--control-seconds", type=number("s", gt=0, hi=3600), default=10.0, metavar="S",
+                   help="seconds of simulated control (default %(default)g)")
     p.set_defaults(run=run_demo)
 
 
 def run_kinematics(args) -> int:
+    from coexos_id.cli.errors import UserError
     from coexos_id.model import kinematics as k
-    table = k.kinematics_table(args.phi, args.l0, args.d0, args.l2, args.phi0, args.reading)
+    try:
+        table = k.kinematics_table(args.phi, args.l0, args.d0, args.l2, args.phi0, args.reading)
+    except ValueError as e:
+        raise UserError(f"{e} (see coexos-id kinematics -h)") from None
     cols = list(table)
     rows = np.stack([np.asarray(table[c], dtype=float) for c in cols], axis=1)
     out = sys.stdout

@@ -7,72 +7,100 @@ from pathlib import Path
 
 
 def register(sub) -> None:
-    from coexos_id.cli.basics import add_backend_argument
-    from coexos_id.data import cohort
-    from coexos_id.experiments import protocol
-    from coexos_id.model import names
-
-    p = sub.add_parser("validate", help="check a dataset (manifest + trial files); lists every problem")
+    p = sub.add_parser("validate", help="check a dataset (manifest + trial files); lists every problem",
+                       description="Check a dataset folder (manifest.json and every trial file) and list every "
+                                   "problem with its file, field or column and rows; exit 1 if any.")
     p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset directory (holds manifest.json)")
     p.set_defaults(run=run_validate)
 
-    p = sub.add_parser("import-csv", help="convert a lab CSV export into a trial of a dataset (mapping file)")
-    p.add_argument("csv", type=Path, metavar="CSV")
+    _add_import_csv(sub)
+    _add_simulate_cohort(sub)
+
+    p = sub.add_parser("plot", help="draw d1-d3 against the elevation angle and the torques of one trial",
+                       description="Draw the passive displacements d1-d3 against the elevation angle "
+                                   "(hysteresis loops) and the drive torques of one trial file, as a PNG.")
+    p.add_argument("trial", type=Path, metavar="TRIAL", help="trial file (.parquet)")
+    p.add_argument("--out", type=Path, default=None, metavar="PNG", help="default: TRIAL's name with .png, here")
+    p.add_argument("--overwrite", action="store_true", help="replace PNG if it exists")
+    p.set_defaults(run=run_plot)
+
+
+def _add_import_csv(sub) -> None:
+    from coexos_id.cli.argtypes import number
+    from coexos_id.data.manifest import ELBOW_RANGE_DEG, PLANE_RANGE_DEG
+    from coexos_id.experiments import protocol
+    from coexos_id.model import names
+
+    p = sub.add_parser("import-csv", help="convert a lab CSV export into a trial of a dataset (mapping file)",
+                       description="Convert a lab system's CSV export into a trial file of a dataset through a "
+                                   "column mapping (datasets/README.md, 'Importing CSV'), and add it to the "
+                                   "dataset's manifest. Nothing is written unless the whole trial is valid.")
+    p.add_argument("csv", type=Path, metavar="CSV", help="the CSV export to import")
     p.add_argument("--mapping", type=Path, required=True, metavar="MAP.toml",
                    help="column mapping (datasets/README.md, 'Importing CSV')")
     p.add_argument("--dataset", type=Path, required=True, metavar="DIR", help="dataset to add the trial to "
                    "(created if missing)")
-    p.add_argument("--trial-id", required=True, metavar="ID")
-    p.add_argument("--participant", required=True, metavar="ID")
-    p.add_argument("--experiment", choices=protocol.EXPERIMENTS, required=True)
-    p.add_argument("--plane", type=float, default=None, metavar="DEG", help="plane of elevation (default 90)")
-    p.add_argument("--elbow", type=float, default=None, metavar="DEG", help="elbow angle alpha (180 = extended)")
+    p.add_argument("--trial-id", required=True, metavar="ID", help="the new trial's id (letters, digits, _ - .)")
+    p.add_argument("--participant", required=True, metavar="ID", help="the participant's id in the manifest")
+    p.add_argument("--experiment", choices=protocol.EXPERIMENTS, required=True, help="the paper's experiment")
+    p.add_argument("--plane", type=number("plane of elevation, deg", lo=PLANE_RANGE_DEG[0], hi=PLANE_RANGE_DEG[1]),
+                   default=None, metavar="DEG", help="plane of elevation, -30..135 (default: the experiment's, 90)")
+    p.add_argument("--elbow", type=number("elbow angle, deg", lo=ELBOW_RANGE_DEG[0], hi=ELBOW_RANGE_DEG[1]),
+                   default=None, metavar="DEG", help="elbow angle alpha, 30..180, 180 = extended "
+                                                     "(default: the experiment's)")
     p.add_argument("--released", action="store_true", help="Experiment IV with the passive joints released")
     p.add_argument("--locked", default=None, metavar="J,J", help="override the locked passive joints "
                    "(comma-separated, '' for none)")
-    p.add_argument("--strapped", default=None, metavar="CUFF,CUFF", help="override the strapped cuffs")
-    p.add_argument("--sample-rate", type=float, default=None, metavar="HZ",
+    p.add_argument("--strapped", default=None, metavar="CUFF,CUFF", help="override the strapped cuffs "
+                   "(comma-separated)")
+    p.add_argument("--sample-rate", type=number("Hz", gt=0, hi=1e6), default=None, metavar="HZ",
                    help="nominal sample rate (default: from the time column)")
     p.add_argument("--align", action="store_true", help="shift streams whose delay was reliably estimated "
                    "(from a sync column) onto the encoders' clock")
     g = p.add_argument_group("a new participant (only if the manifest does not have it)")
-    g.add_argument("--side", choices=names.SIDES)
-    g.add_argument("--sex", choices=names.SEXES)
-    g.add_argument("--height", type=float, metavar="M", help="stature [m]")
-    g.add_argument("--weight", type=float, metavar="KG", help="body mass [kg]")
-    g.add_argument("--l0", type=float, metavar="M", help="|SG| at phi = 0 [m] (paper: 0.18)")
+    g.add_argument("--side", choices=names.SIDES, help="the arm in the exoskeleton")
+    g.add_argument("--sex", choices=names.SEXES, help="for the anthropometric tables (de Leva 1996)")
+    g.add_argument("--height", type=number("m"), metavar="M", help="stature [m]")
+    g.add_argument("--weight", type=number("kg"), metavar="KG", help="body mass [kg]")
+    g.add_argument("--l0", type=number("m"), metavar="M", help="|SG| at phi = 0 [m] (paper: 0.18)")
     p.add_argument("--overwrite", action="store_true", help="replace a trial of the same id")
     p.set_defaults(run=run_import_csv)
 
+
+def _add_simulate_cohort(sub) -> None:
+    from coexos_id.cli.argtypes import number
+    from coexos_id.cli.basics import add_backend_argument
+    from coexos_id.data import cohort
+
     p = sub.add_parser("simulate-cohort", help="simulate the paper's protocol for N participants with known "
-                                               "parameters: DIR/dataset + DIR/truth.json")
-    p.add_argument("--participants", type=int, required=True, metavar="N")
-    p.add_argument("--seed", type=int, required=True, metavar="S")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+                                               "parameters: DIR/dataset + DIR/truth.json",
+                       description="Draw N participants from the population model, simulate the paper's protocol "
+                                   "for each with sensor models, and write a dataset (DIR/dataset) with the "
+                                   "parameters that generated it (DIR/truth.json): fit data with known truth.")
+    p.add_argument("--participants", type=number(integer=True, lo=1, hi=10000), required=True, metavar="N",
+                   help="number of participants")
+    p.add_argument("--seed", type=number(integer=True, lo=0), required=True, metavar="S", help="random seed")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write dataset/ and truth.json")
     p.add_argument("--protocol", choices=sorted(cohort.PROTOCOLS), default="paper",
-                   help="paper: 10 trials per participant (I; II at 0/45/90; III at 150/120/90; IV x3); "
+                   help="default paper: 10 trials per participant (I; II at 0/45/90; III at 150/120/90; IV x3); "
                         "short: 6 (I, II 90, III 120, IV x3)")
-    p.add_argument("--sample-rate", type=float, default=cohort.CohortConfig.sample_rate_hz, metavar="HZ")
-    p.add_argument("--speed", type=float, default=cohort.CohortConfig.speed_deg_s, metavar="DEG_S",
-                   help="mean elevation speed (default %(default)s; the trial length scales with 1/speed)")
-    p.add_argument("--female-fraction", type=float, default=0.0, metavar="F")
+    p.add_argument("--sample-rate", type=number("Hz", gt=0, hi=1e5), default=cohort.CohortConfig.sample_rate_hz,
+                   metavar="HZ", help="logged sample rate (default %(default)g)")
+    p.add_argument("--speed", type=number("deg/s", gt=0, hi=1000), default=cohort.CohortConfig.speed_deg_s,
+                   metavar="DEG_S", help="mean elevation speed (default %(default)s; the trial length scales "
+                                         "with 1/speed)")
+    p.add_argument("--female-fraction", type=number(lo=0, hi=1), default=0.0, metavar="F",
+                   help="fraction of female participants, 0..1 (default %(default)g)")
     p.add_argument("--ideal-sensors", action="store_true", help="no noise, bias, quantisation or delays")
     p.add_argument("--exact-measurements", action="store_true",
                    help="the manifest's anthropometrics equal the truth (no measurement error)")
     add_backend_argument(p)
     p.add_argument("--batch", choices=("auto", "loop", "vmap"), default="auto",
-                   help="MJX only: vmap participants on an accelerator, loop on a CPU (auto); the native "
+                   help="MJX only: vmap participants on an accelerator, loop on a CPU (default auto); the native "
                         "engine runs every participant x trial as a lane of one call")
-    p.add_argument("--name", default="synthetic cohort")
+    p.add_argument("--name", default="synthetic cohort", help="the dataset's name (default %(default)r)")
     p.add_argument("--overwrite", action="store_true", help="replace DIR/dataset and DIR/truth.json")
     p.set_defaults(run=run_simulate_cohort)
-
-    p = sub.add_parser("plot", help="draw d1-d3 against the elevation angle and the torques of one trial")
-    p.add_argument("trial", type=Path, metavar="TRIAL", help="trial file (.parquet)")
-    p.add_argument("--out", type=Path, default=None, metavar="PNG", help="default: TRIAL's name with .png, here")
-    p.add_argument("--overwrite", action="store_true")
-    p.set_defaults(run=run_plot)
-
 
 def run_validate(args) -> int:
     from coexos_id.data import datasets, manifest
@@ -166,6 +194,8 @@ def run_simulate_cohort(args) -> int:
 
 
 def run_plot(args) -> int:
+    import numpy as np
+
     from coexos_id.cli.errors import UserError
     from coexos_id.data import plotting, trialio, validate
     cols, meta = trialio.read_trial(args.trial)
@@ -173,6 +203,10 @@ def run_plot(args) -> int:
     if missing:
         hints = [f"{c}: {validate.column_unit_hint(c)}" for c in cols if validate.column_unit_hint(c)]
         raise UserError(f"{args.trial}: missing column(s) {missing}" + (f" ({'; '.join(hints)})" if hints else ""))
+    t = cols[trialio.TIME]
+    if int(np.isfinite(t).sum()) < 2:
+        raise UserError(f"{args.trial}: {t.size} row(s) with a finite time; a plot needs at least 2 "
+                        f"(check it with `coexos-id validate` on its dataset)")
     out = args.out or Path(args.trial.name).with_suffix(".png")
     plotting.plot_trial(cols, meta, out, title=meta.get("trial", args.trial.stem), overwrite=args.overwrite)
     print(f"wrote {out}")

@@ -7,18 +7,21 @@ from pathlib import Path
 
 
 def register(sub) -> None:
+    from coexos_id.cli.argtypes import number
+
     p = sub.add_parser("sweep", help="batch-simulate a parameter sweep (TOML) on every core or local device",
                        description="Run the sweep described by CONFIG (see fit/sweeps/*.toml) into DIR: "
                                    "DIR/results.parquet, one row per sample (parameters and metrics).")
-    p.add_argument("config", type=Path, metavar="CONFIG.toml")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("config", type=Path, metavar="CONFIG.toml", help="the sweep's configuration (fit/sweeps/*.toml)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="a new or empty folder, or a sweep's own folder (--resume, --overwrite); nothing else")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--overwrite", action="store_true", help="delete a sweep already in DIR and start again")
     g.add_argument("--resume", action="store_true",
                    help="continue the sweep in DIR, skipping finished chunks (starts one if DIR has none)")
-    p.add_argument("--chunk-size", type=int, default=None, metavar="N",
+    p.add_argument("--chunk-size", type=number(integer=True, lo=1), default=None, metavar="N",
                    help="samples per call, all devices or threads together (default: run.chunk_size)")
-    p.add_argument("--devices", type=int, default=None, metavar="N",
+    p.add_argument("--devices", type=number(integer=True, lo=1), default=None, metavar="N",
                    help="run.backend = mjx: use the first N devices (default all)")
     p.add_argument("--check", action="store_true",
                    help="check the configuration and print the plan (chunks, memory); compute nothing")
@@ -34,8 +37,9 @@ def register(sub) -> None:
     p.add_argument("--metrics", nargs="+", default=None, metavar="COLUMN",
                    help="metric columns, e.g. I.d3_max_m (default: headline metrics that vary)")
     p.add_argument("--params", nargs="+", default=None, metavar="NAME", help="parameter columns (default all)")
-    p.add_argument("--bins", type=int, default=12, help="heat-map bins per axis (12)")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--bins", type=number(integer=True, lo=1, hi=1000), default=12, metavar="N",
+                   help="heat-map bins per axis (default %(default)s)")
+    p.add_argument("--overwrite", action="store_true", help="replace plots already in PLOTDIR")
     p.set_defaults(run=run_plot_cmd)
 
 

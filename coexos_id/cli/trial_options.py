@@ -7,13 +7,21 @@ from pathlib import Path
 
 def add_trial_arguments(p) -> None:
     """``--experiment --plane --elbow --released --speed --params --side`` on the parser ``p``."""
+    from coexos_id.cli.argtypes import number
+    from coexos_id.data.manifest import ELBOW_RANGE_DEG, PLANE_RANGE_DEG
     p.add_argument("--experiment", default="I", metavar="I..IV", help="the paper's experiment (default I)")
-    p.add_argument("--plane", type=float, default=None, metavar="DEG", help="elevation plane (default 90)")
-    p.add_argument("--elbow", type=float, default=None, metavar="DEG", help="elbow angle alpha (180 = extended)")
+    p.add_argument("--plane", type=number("plane of elevation, deg", lo=PLANE_RANGE_DEG[0], hi=PLANE_RANGE_DEG[1]),
+                   default=None, metavar="DEG", help=f"elevation plane, {PLANE_RANGE_DEG[0]:g}..{PLANE_RANGE_DEG[1]:g} "
+                                                     f"(default: the experiment's, 90)")
+    p.add_argument("--elbow", type=number("elbow angle, deg", lo=ELBOW_RANGE_DEG[0], hi=ELBOW_RANGE_DEG[1]),
+                   default=None, metavar="DEG", help="elbow angle alpha, 30..180, 180 = extended "
+                                                     "(default: the experiment's)")
     p.add_argument("--released", action="store_true", help="Experiment IV with the passive joints released")
-    p.add_argument("--speed", type=float, default=15.0, metavar="DEG_S", help="mean elevation speed (15)")
-    p.add_argument("--params", type=Path, default=None, metavar="FILE.json", help="parameter file (defaults)")
-    p.add_argument("--side", choices=("right", "left"), default="right")
+    p.add_argument("--speed", type=number("deg/s", gt=0, hi=1000), default=15.0, metavar="DEG_S",
+                   help="mean elevation speed [deg/s] (default %(default)g)")
+    p.add_argument("--params", type=Path, default=None, metavar="FILE.json", help="parameter file (default: "
+                                                                                  "the defaults)")
+    p.add_argument("--side", choices=("right", "left"), default="right", help="arm side (default %(default)s)")
 
 
 def trial_from_args(args):

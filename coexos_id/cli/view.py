@@ -27,7 +27,7 @@ def register(sub) -> None:
                        description="Open mujoco.viewer on one of the paper's trials, simulated by the native "
                                    "engine (the C plugin) with a parameter file, its reference played in real time.")
     add_trial_arguments(p)
-    p.add_argument("--headless", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--headless", type=float, default=None, metavar="SECONDS",   # checked by run_view
                    help="no window: step SECONDS of simulated time as fast as possible and print a summary")
     p.set_defaults(run=run_view)
 

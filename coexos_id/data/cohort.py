@@ -195,6 +195,9 @@ def simulate_cohort(cfg: CohortConfig, out: str | os.PathLike, *, overwrite: boo
     existing = [p for p in targets if p.exists()]
     if existing and not overwrite:
         raise FileExistsError(f"{', '.join(map(str, existing))} exist(s); pass --overwrite to replace")
+    if foreign := [str(p) for p in existing if not written_by_cohort(p)]:
+        raise FileExistsError(f"{', '.join(foreign)}: not written by {SOURCE} (--overwrite replaces only its own "
+                              f"output); nothing was changed -- choose another folder")
     t_start = time.perf_counter()
     device = draw_device(rng_for(cfg.seed, 0))
     members = [draw_participant(rng_for(cfg.seed, 1, k, 0), participant_id(k), cfg) for k in range(cfg.participants)]
@@ -305,6 +308,20 @@ def _write_truth(path: Path, cfg: CohortConfig, device, members, trials) -> None
                                    "parameters": _entries(m.parameters)} for m in members},
            "trials": trials}
     fileio.write_json_atomic(path, doc)
+
+
+def written_by_cohort(path: Path) -> bool:
+    """Whether ``path`` (``DIR/dataset`` or ``DIR/truth.json``) is this module's output: the truth file by its
+    format, the dataset by its manifest's description ("made by `coexos-id simulate-cohort ...`")."""
+    import json
+    path = Path(path)
+    what, key, want = ((path, "format", TRUTH_FORMAT) if path.name == TRUTH else
+                       (path / "manifest.json", "description", f"made by `{SOURCE}"))
+    try:
+        doc = json.loads(what.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and isinstance(doc.get(key), str) and doc[key].startswith(want)
 
 
 def load_truth(path: str | os.PathLike) -> dict:

@@ -25,7 +25,7 @@ from coexos_id.data.align import (
     shift_stream,
 )
 from coexos_id.data.csv_mapping import Mapping, read_mapping
-from coexos_id.data.manifest import write_manifest
+from coexos_id.data.manifest import check_before_write, write_manifest
 from coexos_id.data.problems import DatasetError, DatasetProblem
 from coexos_id.data.schema import (
     MANIFEST,
@@ -63,7 +63,11 @@ def read_csv(path: str | os.PathLike, mapping: Mapping) -> dict[str, np.ndarray]
     except FileNotFoundError:
         raise trialio.TrialFileError(f"{path}: no such CSV file") from None
     except (pa.ArrowException, OSError) as e:
-        raise trialio.TrialFileError(f"{path}: cannot be read as CSV ({e})") from None
+        raise trialio.TrialFileError(f"{path}: cannot be read as CSV ({trialio.one_line(e)})") from None
+    if dups := sorted({c for c in wanted if header.count(c) > 1}):
+        raise trialio.TrialFileError(f"{path}: column(s) {dups} named in {mapping.path} appear more than once in "
+                                     f"the CSV header (columns {[i + 1 for i, c in enumerate(header) if c in dups]}); "
+                                     f"rename them so that each mapped column is unique")
     if missing := [c for c in wanted if c not in header]:
         raise trialio.TrialFileError(f"{path}: column(s) {missing} named in {mapping.path} are not in the CSV "
                                      f"header (found {header}); check [csv] skip_rows and delimiter")
@@ -74,7 +78,7 @@ def read_csv(path: str | os.PathLike, mapping: Mapping) -> dict[str, np.ndarray]
                                   include_columns=wanted, column_types={c: pa.float64() for c in wanted}))
     except (pa.ArrowException, OSError) as e:
         line_hint = f" (CSV line = data row + {mapping.skip_rows + 2})"
-        raise trialio.TrialFileError(f"{path}: {e}{line_hint}") from None
+        raise trialio.TrialFileError(f"{path}: {trialio.one_line(e)}{line_hint}") from None
     return {c: table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in wanted}
 
 
@@ -209,9 +213,10 @@ def import_csv(csv_path: str | os.PathLike, mapping_path: str | os.PathLike, req
             "time_alignment": {s: {**e.as_json(), "applied": imp.applied.get(s, False)}
                                for s, e in imp.estimates.items()},
             "trimmed_rows": list(imp.trimmed_rows)}
-    trialio.write_trial(root / rel, imp.columns, meta, overwrite=req.overwrite)
     trials = tuple(info if t.id == info.id else t for t in manifest.trials) if info.id in existing \
         else manifest.trials + (info,)
     new = dataclasses.replace(manifest, participants=tuple(parts.values()), trials=trials)
+    check_before_write(new, root / MANIFEST)          # what validate would reject is refused before any write
+    trialio.write_trial(root / rel, imp.columns, meta, overwrite=req.overwrite)
     write_manifest(root, new, overwrite=True)
     return info, imp

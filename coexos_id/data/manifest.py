@@ -17,7 +17,7 @@ from typing import Any
 
 from coexos_id import fileio
 from coexos_id.data import trialio
-from coexos_id.data.problems import DatasetProblem
+from coexos_id.data.problems import DatasetError, DatasetProblem
 from coexos_id.data.schema import (
     EXPERIMENTS,
     FORMAT,
@@ -70,6 +70,11 @@ def read_manifest(root: Path) -> tuple[Manifest | None, list[DatasetProblem]]:
         return None, [DatasetProblem(where, f"not valid JSON ({e})")]
     except OSError as e:
         return None, [DatasetProblem(where, f"cannot be read ({e.strerror or e})")]
+    return parse_document(doc, where)
+
+
+def parse_document(doc: Any, where: str) -> tuple[Manifest | None, list[DatasetProblem]]:
+    """A manifest's JSON document -> (manifest or None, its problems); ``where`` names the file."""
     if not isinstance(doc, dict):
         return None, [DatasetProblem(where, "expected a JSON object with 'participants' and 'trials'")]
     problems = []
@@ -114,6 +119,11 @@ def read_manifest(root: Path) -> tuple[Manifest | None, list[DatasetProblem]]:
     desc = doc.get("description", "")
     return Manifest(tuple(participants), tuple(tlist), name if isinstance(name, str) else "",
                     desc if isinstance(desc, str) else ""), problems
+
+
+# What validate accepts for a trial's set-up (the writers and the command line check the same).
+PLANE_RANGE_DEG = (-30.0, 135.0)          # plane of elevation: R1's range
+ELBOW_RANGE_DEG = (30.0, 180.0)           # elbow angle alpha, 180 = extended
 
 
 def _reject_constant(c: str):
@@ -223,10 +233,10 @@ def parse_trial(entry: Any, loc: str, where: str,
         problems.append(DatasetProblem(where, f"experiment {exp!r} must be one of {EXPERIMENTS}", f"{loc}.experiment"))
     vals = {}
     if "plane_deg" in entry:
-        vals["plane_deg"] = _number(entry, "plane_deg", loc, where, problems, -30.0, 135.0,
+        vals["plane_deg"] = _number(entry, "plane_deg", loc, where, problems, *PLANE_RANGE_DEG,
                                     "plane of elevation, degrees (R1 range)")
     if "elbow_deg" in entry:
-        vals["elbow_deg"] = _number(entry, "elbow_deg", loc, where, problems, 30.0, 180.0,
+        vals["elbow_deg"] = _number(entry, "elbow_deg", loc, where, problems, *ELBOW_RANGE_DEG,
                                     "elbow angle alpha, degrees, 180 = extended")
     if "sample_rate_hz" in entry:
         vals["sample_rate_hz"] = _number(entry, "sample_rate_hz", loc, where, problems, 1e-3, MAX_SAMPLE_RATE_HZ,
@@ -313,5 +323,17 @@ def write_manifest(root: Path, manifest: Manifest, *, overwrite: bool = False) -
     path = Path(root) / MANIFEST
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
+    check_before_write(manifest, path)
     fileio.write_json_atomic(path, manifest.to_json())
     return path
+
+
+def check_before_write(manifest: Manifest, path: Path) -> None:
+    """Refuse (:class:`DatasetError`) a manifest that ``validate`` would reject, before anything is written."""
+    doc = manifest.to_json()
+    bad = fileio.non_finite_fields(doc)
+    problems = [DatasetProblem(str(path), "NaN or infinity: give a finite number", f) for f in bad]
+    if not problems:
+        problems = parse_document(doc, str(path))[1]
+    if problems:
+        raise DatasetError(problems, Path(path).parent)

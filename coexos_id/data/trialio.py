@@ -51,6 +51,11 @@ class TrialFileError(ValueError):
     """A trial file that cannot be read as a trial; the message names the file and column."""
 
 
+def one_line(e: BaseException) -> str:
+    """A library's error message on one line (pyarrow's span several)."""
+    return " ".join(str(e).split())
+
+
 def write_trial(path: str | os.PathLike, columns: dict[str, np.ndarray], meta: dict, *,
                 overwrite: bool = False) -> Path:
     """Write one trial atomically (temporary file + rename); refuses to overwrite unless asked."""
@@ -65,8 +70,9 @@ def write_trial(path: str | os.PathLike, columns: dict[str, np.ndarray], meta: d
         raise TrialFileError(f"{path}: missing required column(s) {missing}")
     order = [c for c in COLUMNS if c in columns]
     table = pa.table({c: pa.array(np.asarray(columns[c], dtype=np.float64)) for c in order})
-    doc = {"format": FORMAT, "version": FORMAT_VERSION, **meta}
-    table = table.replace_schema_metadata({META_KEY: json.dumps(doc).encode()})
+    # Statistics in the metadata may be undefined (NaN: an empty stream); JSON holds them as null.
+    doc = fileio.nulls_for_non_finite({"format": FORMAT, "version": FORMAT_VERSION, **meta})
+    table = table.replace_schema_metadata({META_KEY: fileio.dumps_json(doc, f"{path} (metadata)").encode()})
     fileio.write_atomic(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
     return path
 
@@ -79,7 +85,7 @@ def read_trial(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
     except FileNotFoundError:
         raise TrialFileError(f"{path}: no such trial file") from None
     except (pa.ArrowException, OSError) as e:
-        raise TrialFileError(f"{path}: not a readable Parquet file ({e})") from None
+        raise TrialFileError(f"{path}: not a readable Parquet file ({one_line(e)})") from None
     raw = (table.schema.metadata or {}).get(META_KEY)
     try:
         meta = json.loads(raw) if raw else {}

@@ -239,7 +239,7 @@ def check_files(root: Path, manifest: Manifest) -> list[DatasetProblem]:
             problems.append(DatasetProblem(file, f"cannot be read as a trial: {str(e).removeprefix(file + ': ')}"))
             continue
         except Exception as e:  # noqa: BLE001 -- an untrusted file must not crash validation
-            problems.append(DatasetProblem(file, f"cannot be read as a trial ({type(e).__name__}: {e})"))
+            problems.append(DatasetProblem(file, f"cannot be read as a trial ({type(e).__name__}: {trialio.one_line(e)})"))
             continue
         problems += check_columns(file, cols, t.sample_rate_hz)
         problems += _compare_meta(file, meta, t, parts.get(t.participant))

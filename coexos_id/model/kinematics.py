@@ -133,12 +133,46 @@ def passive_d3_mm(phi_deg, l0_mm=L0_MM, d0_mm=D0_MM, l2_mm=L2_MM, phi0_deg=PHI0_
             - l3_mm(phi_deg, l0_mm, d0_mm, l2_mm, reading))
 
 
+# The inputs the table accepts: the humeral elevation's range and lengths of a human shoulder and
+# of the mechanism (Eq. 5 is a regression over elevations of 0-180 deg; beyond these it means nothing).
+PHI_RANGE_DEG = (-90.0, 180.0)
+L0_RANGE_MM = (50.0, 400.0)           # |SG| at phi = 0 (paper: 180 mm)
+D0_RANGE_MM = (-300.0, 300.0)         # R2 above the GH (paper: 30 mm)
+L2_RANGE_MM = (10.0, 1000.0)          # GH to the upper-arm rotation (paper: 150 mm)
+
+
+def check_table_inputs(phi_deg, l0_mm, d0_mm, l2_mm, phi0_deg) -> None:
+    """Refuse inputs outside the ranges above (ValueError naming the input, its value and its range)."""
+    import numpy as np
+    phi = np.atleast_1d(np.asarray(phi_deg, dtype=float))
+    if phi.size == 0:
+        raise ValueError("phi: no angles given")
+    checks = (("phi", phi, PHI_RANGE_DEG, "deg"), ("phi0", np.asarray([phi0_deg], float), PHI_RANGE_DEG, "deg"),
+              ("l0", np.asarray([l0_mm], float), L0_RANGE_MM, "mm"),
+              ("d0", np.asarray([d0_mm], float), D0_RANGE_MM, "mm"),
+              ("l2", np.asarray([l2_mm], float), L2_RANGE_MM, "mm"))
+    for name, v, (lo, hi), unit in checks:
+        bad = v[~(np.isfinite(v) & (v >= lo) & (v <= hi))]
+        if bad.size:
+            raise ValueError(f"{name} = {bad[0]:g} {unit} is outside {lo:g}..{hi:g} {unit}")
+
+
 def kinematics_table(phi_deg, l0_mm=L0_MM, d0_mm=D0_MM, l2_mm=L2_MM, phi0_deg=PHI0_DEG,
                      reading=READING_SIGN_CORRECTED):
-    """Columns of ``coexos-id kinematics``: dict name -> array [deg or mm]."""
+    """Columns of ``coexos-id kinematics``: dict name -> array [deg or mm].
+
+    ValueError (naming the input) for inputs outside the ranges above, or where the guide-bar
+    mechanism of Eq. 7 cannot close (``|l1 sin(phi)| > l2``: d3 would be NaN)."""
+    import numpy as np
+    check_table_inputs(phi_deg, l0_mm, d0_mm, l2_mm, phi0_deg)
     phi = _namespace(None).asarray(phi_deg, dtype=float)
     x0, y0, z0 = gh_centre_mm(phi, l0_mm)
     d1, d2 = passive_d12_mm(phi, l0_mm, phi0_deg)
     d3 = passive_d3_mm(phi, l0_mm, d0_mm, l2_mm, phi0_deg, reading)
+    open_at = np.atleast_1d(np.asarray(phi))[~np.isfinite(np.atleast_1d(np.asarray(d3)))]
+    if open_at.size:
+        raise ValueError(f"the guide-bar mechanism of Eq. 7 cannot close at phi = {open_at[0]:g} deg with d0 = "
+                         f"{d0_mm:g} mm, l2 = {l2_mm:g} mm (|l1 sin(phi)| > l2); use a longer l2 or a d0 nearer "
+                         f"{D0_MM:g} mm")
     return {"phi_deg": phi, "x0_mm": x0, "y0_mm": y0, "z0_mm": z0,
             "d1_mm": d1, "d2_mm": d2, "d3_mm": d3}

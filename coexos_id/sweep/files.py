@@ -127,7 +127,7 @@ def chunk_table(cfg: SweepConfig, rows: range, values: np.ndarray, metrics: np.n
             x = metrics[:, e, k].astype(np.float64)
             cols[f"{lab}.{m}"] = pa.array(x > 0.5) if m == "diverged" else pa.array(x)
     meta = {"format": FORMAT, "version": FORMAT_VERSION, "digest": digest, "rows": [rows.start, rows.stop]}
-    return pa.table(cols, metadata={META_KEY: json.dumps(meta).encode()})
+    return pa.table(cols, metadata={META_KEY: fileio.dumps_json(meta, "sweep chunk metadata").encode()})
 
 
 def part_path(out: Path, k: int) -> Path:
@@ -163,7 +163,7 @@ def read_results(path: str | Path):
         t = pq.read_table(path)
         meta = json.loads(t.schema.metadata[META_KEY])
     except Exception as e:
-        raise SweepConfigError(f"{path}: not a sweep results table ({e})") from None
+        raise SweepConfigError(f"{path}: not a sweep results table ({' '.join(str(e).split())})") from None
     if meta.get("format") != FORMAT:
         raise SweepConfigError(f"{path}: not a sweep results table (format {meta.get('format')!r})")
     return t, meta
@@ -200,8 +200,31 @@ def open_trajectories(out: Path, cfg: SweepConfig, inputs: SweepInputs, pl: Plan
     return g
 
 
+def is_sweep(out: Path) -> bool:
+    """Whether ``out`` holds a sweep: its ``manifest.json`` is a sweep's (format ``coexos-id/sweep``)."""
+    try:
+        doc = json.loads((Path(out) / MANIFEST).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == FORMAT
+
+
+def foreign_contents(out: Path) -> list[str]:
+    """The entries of ``out`` that keep it from being a sweep's folder ([] if it is a sweep, empty or missing).
+
+    A folder that is not a sweep's (no sweep manifest) but holds anything besides the temporary
+    files a killed sweep leaves is not the tool's to write into or clear."""
+    out = Path(out)
+    if not out.is_dir() or is_sweep(out):
+        return []
+    ours_tmp = tuple(f".{name}." for name in OUR_FILES)
+    return sorted(p.name for p in out.iterdir() if not (p.name.startswith(ours_tmp) and p.name.endswith(".tmp")))
+
+
 def clear(out: Path) -> None:
-    """Remove this sweep's files from ``out`` (and temporary files a kill left)."""
+    """Remove this sweep's files from ``out`` (and temporary files a kill left); only a sweep's folder."""
+    if foreign_contents(out):
+        raise SweepConfigError(f"{out}: not a sweep's folder (no sweep manifest.json); nothing was removed")
     for name in OUR_FILES:
         p = out / name
         if p.is_dir():
@@ -225,6 +248,6 @@ def consolidate(out: Path, cfg: SweepConfig, pl: Plan, digest: str, backend: str
             "parameters": list(cfg.names), "experiments": list(cfg.labels), "units": units_of(cfg),
             "design": cfg.design, "seed": cfg.seed, "chunk_size": pl.chunk_size, "x64": cfg.run.x64,
             "window_phases": list(cfg.window_phases), "backend": backend}
-    table = table.replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
+    table = table.replace_schema_metadata({META_KEY: fileio.dumps_json(meta, str(out / RESULTS)).encode()})
     write(out / RESULTS, lambda t: pq.write_table(table, t))
     shutil.rmtree(out / PARTS, ignore_errors=True)

@@ -180,6 +180,11 @@ def _check_request(cfg: SweepConfig, out: str | Path, mode: str) -> Path:
             f"{cfg.source}: run.x64 = {str(cfg.run.x64).lower()} but JAX runs in "
             f"{'float64' if jax.config.jax_enable_x64 else 'float32'}; call "
             f"coexos_id.jaxsetup.configure(x64={cfg.run.x64}) before JAX is used (the CLI does)")
+    if foreign := files.foreign_contents(out):
+        shown = ", ".join(foreign[:5]) + (f" (+{len(foreign) - 5} more)" if len(foreign) > 5 else "")
+        raise SweepConfigError(
+            f"{out}: not a sweep's folder (it holds {shown} and no sweep manifest.json); nothing there is "
+            f"changed -- give --out a new or empty folder")
     if mode == "new" and ((out / MANIFEST).exists() or (out / RESULTS).exists()):
         raise FileExistsError(f"{out} holds a sweep; pass --resume to continue it or --overwrite to start again")
     return out
@@ -262,7 +267,6 @@ def _prepare(out: Path, cfg: SweepConfig, pl: Plan, ex, digest: str, inputs_d: s
     import jax
     out.mkdir(parents=True, exist_ok=True)
     if new:
-        files.write(out / CONFIG_COPY, lambda t: t.write_text(cfg.text))
         files.write_json(out / MANIFEST, {
             "format": files.FORMAT, "version": files.FORMAT_VERSION, "name": cfg.name, "digest": digest,
             "code": files.code_digest(), "inputs": inputs_d, "n_samples": pl.n_samples,
@@ -270,6 +274,7 @@ def _prepare(out: Path, cfg: SweepConfig, pl: Plan, ex, digest: str, inputs_d: s
             "parameters": list(cfg.names), "experiments": list(cfg.labels), "config": cfg.source,
             "x64": cfg.run.x64, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "jax": jax.__version__,
             "backend": ex.inputs.backend, "devices": ex.devices_text()})
+        files.write(out / CONFIG_COPY, lambda t: t.write_text(cfg.text))     # after the manifest: it marks ours
     (out / PARTS).mkdir(exist_ok=True)
     for p in (out / PARTS).glob(".*.tmp"):      # a write interrupted by a kill
         p.unlink()
