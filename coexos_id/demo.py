@@ -47,12 +47,13 @@ def compare(result, truth: dict[str, float], start: dict[str, float] | None = No
     for j, lab in enumerate(result.layout.labels()):
         name = lab.split("/")[-1]
         tv = truth.get(name)
-        s = (start or {}).get(name, float("nan"))
+        s = (start or {}).get(name)          # None where there is no start value (JSON: null)
         row = {"label": lab, "name": name, "unit": "s" if name.startswith("offset.") else units.unit_of(name),
-               "start": float(s), "fitted": float(result.x[j]), "ci95": [float(lo[j]), float(hi[j])],
+               "start": None if s is None else float(s), "fitted": float(result.x[j]),
+               "ci95": [float(lo[j]), float(hi[j])],
                "truth": None if tv is None else float(tv),
                "covered": None if tv is None else bool(lo[j] <= tv <= hi[j])}
-        if tv is not None and math.isfinite(s):
+        if tv is not None and s is not None and math.isfinite(s):
             row["start_error"] = float(s - tv)
             row["fitted_error"] = float(result.x[j] - tv)
         rows.append(row)
@@ -66,7 +67,8 @@ def format_table(rows: list[dict], indent: str = "") -> str:
     for r in rows:
         tv = "" if r["truth"] is None else f"{r['truth']:9.4g}"
         cov = "-" if r["covered"] is None else ("yes" if r["covered"] else "NO")
-        out.append(f"{indent}{r['name']:38s} {r['unit']:6s} {r['start']:9.4g} {r['fitted']:9.4g} "
+        start = "" if r["start"] is None else f"{r['start']:9.4g}"
+        out.append(f"{indent}{r['name']:38s} {r['unit']:6s} {start:>9s} {r['fitted']:9.4g} "
                    f"[{r['ci95'][0]:9.4g}, {r['ci95'][1]:9.4g}] {tv:>9s}  {cov}")
     return "\n".join(out)
 
@@ -151,6 +153,12 @@ def _print_fit(result, cfg, rows: list[dict]) -> None:
     from coexos_id.model import units
     print(f"      {result.iterations} iterations in {result.wall_time_s:.0f} s; residual RMS d3 "
           f"{result.residual_rms['d3_mm']:.2f} mm, T2 {result.residual_rms['T2_nm']:.2f} N*m")
+    offsets = next(iter(result.sensor_errors.values()), {}).get("torque_offset_nm")
+    if offsets:
+        print("      torque-sensor offsets profiled out: " + ", ".join(f"{k} {v:+.3f}" for k, v in offsets.items())
+              + " N*m (params.json, sensor_errors)")
+    if result.chi_square:
+        print(f"      against noise alone: {result.chi_square['verdict']}")
     print(format_table(rows, indent="      "))
     held = [r for r in rows if r["covered"] is not None]
     print(f"      the truth lies in the 95 % interval for {sum(r['covered'] for r in held)} of {len(held)} parameters")

@@ -9,6 +9,8 @@ import signal
 import sys
 from pathlib import Path
 
+from coexos_id.cli import argtypes
+
 
 def _spec_args(p: argparse.ArgumentParser) -> None:
     from coexos_id.experiments import protocol
@@ -50,7 +52,8 @@ def _sim_args(g) -> None:
                    help="simulated participant: relaxed (the device carries the arm), active (moves along the "
                         "task, holding the humerus's orientation stiffly) or adapting (active, but stiff only about "
                         "the task's elevation axis); default relaxed in passive mode, active otherwise")
-    g.add_argument("--effort", type=float, default=1.0, metavar="F",
+    g.add_argument("--effort", type=argtypes.number("fraction of the arm's weight", lo=0.0, hi=2.0), default=1.0,
+                   metavar="F",
                    help="active participant's strength, fraction of their own arm's weight they carry (1)")
     g.add_argument("--fault", action="append", default=[], metavar="KIND@T[:ARG][/DUR]",
                    help="inject a fault at T s of SYNC time: frame_loss@T:P, delay@T:S, drive_fault@T:R2, emcy@T:R2, "
@@ -95,7 +98,7 @@ def register(sub) -> None:
                    help="identified parameters (coexos-id fit); default: the bundled defaults")
     p.add_argument("--profile", type=Path, default=DEFAULT_PROFILE, metavar="FILE.toml", help="device profile")
     p.add_argument("--mode", choices=MODES, default="passive")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=argtypes.number("s", gt=0), default=None, metavar="S",
                    help="length of the run phase [s] (default: the task, passive/assist; required otherwise)")
     p.add_argument("--interface", default="socketcan", help="python-can interface of the device (socketcan)")
     p.add_argument("--channel", default="can0", help="python-can channel (can0)")
@@ -127,7 +130,8 @@ def register(sub) -> None:
     p.add_argument("--channel", default="coexos-sim", help="channel name clients open")
     p.add_argument("--sync-hz", type=float, default=None, metavar="HZ",
                    help="expected control rate (the device adopts the master's 0x1006 anyway)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=argtypes.number("s", gt=0), default=None, metavar="S",
+                   help="stop after S seconds (default: run until stdin closes or Ctrl-C)")
     p.add_argument("--side", choices=("right", "left"), default="right")
     p.add_argument("--sex", choices=("male", "female"), default="male", help=argparse.SUPPRESS)
     p.add_argument("--plant", choices=("mujoco", "light"), default="mujoco",

@@ -8,7 +8,11 @@ from pathlib import Path
 
 
 def register(sub) -> None:
-    p = sub.add_parser("fit", help="identify springs, friction, tissue hysteresis from a dataset")
+    p = sub.add_parser("fit", help="identify springs, friction, tissue hysteresis from a dataset",
+                       description="Fit the recipe's device and participant parameters to a dataset's trials "
+                                   "(fit/README.md): writes DIR/params.json with 95 % intervals, the sensor "
+                                   "errors and a chi-square check, one parameter file per participant, the "
+                                   "fitted MJCF and an HTML report.")
     p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset directory (manifest.json + trials)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results: params.json, report/, MJCF")
     p.add_argument("--config", type=Path, default=None, metavar="FIT.toml", help="fit recipe (fit/*.toml)")
@@ -16,7 +20,8 @@ def register(sub) -> None:
                    help="a cohort fit: fix its device parameters, fit only the participant (new patient)")
     p.add_argument("--participant", action="append", default=None, metavar="ID",
                    help="fit only these participants' trials (repeatable)")
-    p.add_argument("--max-iterations", type=int, default=None)
+    p.add_argument("--max-iterations", type=int, default=None, metavar="N",
+                   help="cap on the optimiser's iterations (default: the recipe's max_iterations)")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.json")
     p.add_argument("--overwrite", action="store_true", help="replace existing results in DIR")
     p.set_defaults(run=run_fit)
