@@ -6,6 +6,7 @@ the data is simulated with the same time step as the fit, with sensor noise adde
 
 import dataclasses
 import functools
+import json
 import logging
 from pathlib import Path
 
@@ -48,7 +49,7 @@ def _truth(seed=20261213):
     return params.from_flat(flat)
 
 
-def _trials(sim, truth, experiments_, seed):
+def _trials(sim, truth, experiments_, seed, sensor_errors=False):
     rng = np.random.default_rng(seed)
     roll = jax.jit(sim.rollout)
     out = []
@@ -61,6 +62,12 @@ def _trials(sim, truth, experiments_, seed):
             cols[c] = cols[c] + rng.normal(0, NOISE_D, cols[c].shape)
         for j in range(1, 6):
             cols[f"torque_R{j}_nm"] = cols[f"torque_R{j}_nm"] + rng.normal(0, NOISE_T, cols["time_s"].shape)
+        # The sensors' own errors (experiments/sensors.py): a bias per torque sensor, a gain per draw wire.
+        if sensor_errors:
+            for c, g in zip(("d1_m", "d2_m", "d3_m"), 1.0 + rng.normal(0, 1e-3, 3)):
+                cols[c] = g * cols[c]
+            for j, b in enumerate(rng.normal(0, 0.15, 5), start=1):
+                cols[f"torque_R{j}_nm"] = cols[f"torque_R{j}_nm"] + b
         cond = spec.condition()
         out.append(problem.RawTrial(e, "p01", cols, np.asarray(cond.lock), np.asarray(cond.strapped), e))
     return out
@@ -73,7 +80,7 @@ def recovery(fit_sim):
     cfg = FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
                             torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd",
-                            reweight_channels=True)
+                            reweight_channels=True, torque_offsets=False)
     result = run_fit(trials, cfg, progress=False, sim=fit_sim)
     return truth, result, cfg
 
@@ -204,7 +211,10 @@ def test_outputs_are_complete_and_loadable(recovery, tmp_path):
     paths = results.write_results(res, cfg, tmp_path / "fit")
     p = paramfile.load(paths["params"])
     assert float(p.device.sliders.stiffness_n_per_m[2]) == pytest.approx(res.x[0])
-    assert (tmp_path / "fit" / "report" / "report.html").read_text().count("<img") >= 4
+    page = (tmp_path / "fit" / "report" / "report.html").read_text()
+    assert page.count("<img") >= 4 and res.chi_square["verdict"][:20] in page
+    doc = json.loads(paths["params"].read_text())
+    assert doc["sensor_errors"] == res.sensor_errors and doc["diagnostics"]["chi_square"]["dof"] > 1000
     with pytest.raises(FileExistsError):
         results.write_results(res, cfg, tmp_path / "fit")
 
@@ -317,9 +327,9 @@ def test_fit_with_an_optax_optimiser(fit_sim, tmp_path):
     raw = dataclasses.replace(raw, columns={k: v[:100] for k, v in raw.columns.items()})
     recipe = tmp_path / "adam.toml"
     recipe.write_text('[fit]\noptimizer = "adam"\nlearning_rate = 0.05\nmax_iterations = 4\n'
-                      'jacobian = "fd"\nfit_offsets = false\nintervals = "gauss-newton"\n')
-    cfg = dataclasses.replace(FitConfig.load(recipe), device=FITTED_DEVICE, participant=FITTED_PARTICIPANT,
-                              displacement_noise_m=NOISE_D, torque_noise_nm=NOISE_T)
+                      'jacobian = "fd"\nfit_offsets = false\nintervals = "gauss-newton"\n'
+                      f'displacement_noise_m = {NOISE_D}\ntorque_noise_nm = {NOISE_T}\n')
+    cfg = dataclasses.replace(FitConfig.load(recipe), device=FITTED_DEVICE, participant=FITTED_PARTICIPANT)
     res = run_fit([raw], cfg, progress=False, sim=fit_sim)
     h = res.cost_history
     print("adam history", np.round(h, 1))
@@ -351,6 +361,9 @@ def test_bad_recipes_are_refused(tmp_path):
         FitConfig.load(bad)
     bad.write_text('[fit]\noptimizer = "newton"\n')
     with pytest.raises(FitError, match=r"bad.toml: \[fit\] optimizer: 'newton': choose one of"):
+        FitConfig.load(bad)
+    bad.write_text('[fitt]\nmax_iterations = 3\n')             # a misspelled table is not ignored
+    with pytest.raises(FitError, match=r"\['fitt'\] outside the \[fit\] table"):
         FitConfig.load(bad)
 
 
@@ -542,11 +555,17 @@ def test_recovery_and_coverage_over_repeated_seeds(fit_sim):
     Measured 2026-12-15 (session 6: the drives without gear friction, intervals floored at Gauss-Newton):
     11 of 12 intervals cover (seed 202 misses l0 by 0.2 %), errors <= 0.27 %; the three fits take
     about 2.3 min on the 2-core VM, so CI runs it (before: 12 of 12 with reweighting, 16-19 min,
-    skipped unless asked; fit/README.md "Drive friction")."""
+    skipped unless asked; fit/README.md "Drive friction").
+
+    The data have no sensor biases or gains here and the fit profiles no offsets (issue 4's set-up).
+    With biases and gains in the data and profiled out, 10 of 12 cover; over six seeds the largest
+    misses are the optimiser's, not the intervals': seed 101 stops 0.9 above the truth's cost (l0 4.4
+    sd off), seed 404 crawls along the P3-spring/tissue valley to the iteration cap (fit/README.md,
+    "Sensor errors"; issue 20 open)."""
     cfg = FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
                             max_iterations=14, tolerance=1e-6, displacement_noise_m=NOISE_D,
                             torque_noise_nm=NOISE_T, timestep_s=0.001, substeps=10, jacobian="fd",
-                            reweight_channels=True)
+                            reweight_channels=True, torque_offsets=False)
     covered, rel = [], []
     for truth_seed, noise_seed in ((101, 11), (202, 22), (303, 33)):
         truth = _truth(truth_seed)

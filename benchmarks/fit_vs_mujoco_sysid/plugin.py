@@ -56,10 +56,11 @@ def truth_params(seed: int = TRUTH_SEED) -> params.Params:
 
 
 def fit_config(max_iter: int, tolerance: float):
-    """The recipe of coexos-id's fit: the fitted names, no delays, the data's noise, native engine, central
+    """The recipe of coexos-id's fit: the fitted names, no delays, no sensor offsets (the data have none,
+    and mujoco.sysid's residual has no such nuisance), the data's noise, native engine, central
     differences; otherwise the defaults (intervals: "hac", the Newey-West sandwich)."""
     from coexos_id.identify.config import FitConfig
-    return FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False,
+    return FitConfig(device=FITTED_DEVICE, participant=FITTED_PARTICIPANT, fit_offsets=False, torque_offsets=False,
                      max_iterations=max_iter, tolerance=tolerance, displacement_noise_m=NOISE_D_M,
                      torque_noise_nm=NOISE_T_NM, timestep_s=0.001, substeps=10, backend="native",
                      jacobian="fd", reweight_channels=False)

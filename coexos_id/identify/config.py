@@ -42,6 +42,9 @@ OPTIMIZERS = ("levenberg-marquardt",) + OPTAX_OPTIMIZERS
 # How the Jacobian is computed (``identify/jacobians.py``, ``resolve_jacobian_mode``).
 JACOBIAN_MODES = ("auto", "vmap", "loop", "fd")
 INTERVALS = ("hac", "gauss-newton")
+# The sensors' white noise by their datasheets (experiments/sensors.py): where a recipe file does not
+# state a noise level, the fit starts from this one and estimates it from the residuals.
+DATASHEET_NOISE = {"displacement_noise_m": 1e-4, "torque_noise_nm": 0.05}
 
 
 class FitError(ValueError):
@@ -78,6 +81,14 @@ class FitConfig:
     seed: int = 0
     displacement_noise_m: float = _field(5e-4, gt=0.0)   # sigma of d1-d3 (draw-wire noise and resolution)
     torque_noise_nm: float = _field(0.3, gt=0.0)         # sigma of T1-T5
+    estimate_displacement_noise: bool = False
+    estimate_torque_noise: bool = False
+    # re-estimate that noise level from the residuals at the optimum (up or down) and refit; a recipe file
+    # that does not state a noise level gets this, starting from the sensors' datasheet level (FitConfig.load)
+    torque_offsets: bool = True          # an offset per torque sensor and trial, profiled out (residuals.sensor_errors)
+    draw_wire_gain_sd: float = _field(0.0, min=0.0)
+    # prior sd of each draw-wire sensor's gain per trial around 1 (the datasheet's linearity class), profiled out;
+    # 0: gains taken as 1
     prior_relative_std: float = _field(0.0, min=0.0)     # > 0: weak prior around the start values (MAP)
     backend: str = _field("auto", choices=BACKENDS)
     # the simulation engine: "native" (the C plugin under C MuJoCo, every rollout a lane of mujoco.rollout on
@@ -111,9 +122,17 @@ class FitConfig:
     def load(cls, path: Path | str) -> FitConfig:
         """The recipe's ``[fit]`` table; every problem is one line naming the file and the key."""
         doc = fileio.read_toml(path, "fit config", FitError)
+        outside = sorted(set(doc) - {"fit"})
+        if outside:            # a misspelled table would otherwise leave the recipe at its defaults unnoticed
+            raise FitError(f"{path}: {outside} outside the [fit] table; a recipe holds [fit] and [fit.consider] "
+                           "only (fit/README.md)")
         kw, problems = fileio.check_table(doc.get("fit", {}), cls, "fit")
         if problems:
             raise FitError("\n".join(f"{path}: {p}" for p in problems))
+        for key, group in (("displacement_noise_m", "displacement"), ("torque_noise_nm", "torque")):
+            if key not in kw:                 # not stated: estimated from the data, from the datasheet's level
+                kw.setdefault(f"estimate_{group}_noise", True)
+                kw[key] = DATASHEET_NOISE[key]
         return cls(**kw)
 
 

@@ -144,8 +144,15 @@ def pad_batch(trials: list[residuals.TrialData], n_sims: list[int], cfg: FitConf
                   "ff_ed": np.concatenate([tr.ff_ed, np.zeros((4, ps, 5))], 1)}
         out.append(residuals.TrialData(tr.cond, q, qd, t_meas, pad(tr.d_meas), pad(tr.t2_meas),
                                        pad(tr.d_weight) / cfg.displacement_noise_m,
-                                       pad(tr.t_weight) / cfg.torque_noise_nm, tr.base, **ff))
+                                       pad(tr.t_weight) / cfg.torque_noise_nm, tr.base, **ff,
+                                       sensor_model=sensor_model(cfg)))
     return jax.tree.map(lambda *x: np.stack(x), *out)
+
+
+def sensor_model(cfg: FitConfig) -> np.ndarray:
+    """``TrialData.sensor_model`` of a recipe: which sensor errors the residuals profile out."""
+    sd = cfg.draw_wire_gain_sd
+    return np.array([1.0 if cfg.torque_offsets else 0.0, 1.0 / sd ** 2 if sd > 0 else 0.0])
 
 
 @dataclasses.dataclass
@@ -189,6 +196,26 @@ class FitProblem:
             if J is not None:
                 J = np.concatenate([J, self.prior.jacobian(np.asarray(residuals.dphys_du(u, self.lo, self.hi)))])
         return r, J, r_t
+
+    def sensor_errors(self, u) -> tuple[np.ndarray, np.ndarray]:
+        """The profiled sensor errors of every trial at ``u``: ``(gains (n_trials, 3), offsets (n_trials, 5))``.
+
+        From one evaluation with the profiling off (the same program: ``sensor_model`` is data), whose
+        weighted residuals give the simulated readings wherever a sample carries weight."""
+        b = self.batch
+        if b.sensor_model is None:
+            return np.ones((len(self.trials), 3)), np.zeros((len(self.trials), 5))
+        cols = [self.layout.trial_columns(i) for i in range(len(self.trials))]
+        U = np.stack([u[c] for c in cols])
+        r0 = np.asarray(self.residuals_fn(U, dataclasses.replace(b, sensor_model=np.zeros_like(b.sensor_model))))
+        m = b.t_meas.shape[1]
+        rd, rt = r0[:, :3 * m].reshape(-1, m, 3), r0[:, 3 * m:].reshape(-1, m, 5)
+        unweight = lambda r, w: np.divide(r, w, out=np.zeros_like(r), where=w > 0)
+        out = [residuals.sensor_errors(jax.tree.map(lambda a, i=i: np.asarray(a[i]), b),
+                                       b.d_meas[i] + unweight(rd[i], b.d_weight[i]),
+                                       b.t2_meas[i] + unweight(rt[i], b.t_weight[i]), np)
+               for i in range(len(self.trials))]
+        return np.stack([np.broadcast_to(g, (3,)) for g, _ in out]), np.stack([np.broadcast_to(o, (5,)) for _, o in out])
 
     def cost(self, u=None) -> float:
         """Half the sum of squares of the objective (no Jacobian); at the start values by default."""

@@ -20,7 +20,13 @@ from coexos_id.identify.residuals import CHANNELS_D, CHANNELS_T, unit_of
 
 
 def simulated_channels(result, cfg):
-    """Per trial: (t, d_meas, d_sim, T_meas, T_sim) from the final residuals (no extra simulation)."""
+    """Per trial: (t, d_meas, d_sim, T_meas, T_sim) from the final residuals (no extra simulation).
+
+    The simulated readings include the profiled sensor errors; the residuals are unweighted with the
+    noise levels the fit ended with (a reweighting stage changes them)."""
+    noise = (getattr(result, "uncertainty", {}) or {}).get("reweighted_noise") or {}
+    sigma_d = noise.get("displacement_m", cfg.displacement_noise_m)
+    sigma_t = noise.get("torque_nm", cfg.torque_noise_nm)
     out = []
     for k, tr in enumerate(result.trials):
         c = tr.columns
@@ -30,8 +36,8 @@ def simulated_channels(result, cfg):
         t_meas = np.stack([c[n] for n in CHANNELS_T], axis=1)
         r = result.residuals_by_trial[k]
         M = r.size // 8
-        rd = r[: M * 3].reshape(M, 3)[:m] * cfg.displacement_noise_m
-        rt = r[M * 3:].reshape(M, 5)[:m] * cfg.torque_noise_nm
+        rd = r[: M * 3].reshape(M, 3)[:m] * sigma_d
+        rt = r[M * 3:].reshape(M, 5)[:m] * sigma_t
         out.append((t, d_meas, d_meas + rd, t_meas, t_meas + rt))
     return out
 
@@ -118,6 +124,21 @@ def _correlation_figure(result, out_dir: Path) -> None:
     plt.close(fig)
 
 
+def _sensor_table(result) -> str:
+    """The sensor errors profiled out per trial (torque offsets, draw-wire gains) as an HTML table."""
+    errs = getattr(result, "sensor_errors", {}) or {}
+    cols = sorted({(kind, ch) for e in errs.values() for kind, chans in e.items() for ch in chans})
+    if not cols:
+        return ""
+    unit = {"torque_offset_nm": "offset [N*m]", "draw_wire_gain": "gain - 1 [%]"}
+    head = "".join(f"<th>{ch} {unit[k]}</th>" for k, ch in cols)
+    fmt = lambda k, v: f"{v:+.3f}" if k == "torque_offset_nm" else f"{(v - 1) * 100:+.3f}"
+    rows = "".join(f"<tr><td>{html.escape(tid)}</td>" + "".join(f"<td>{fmt(k, e[k][ch])}</td>" for k, ch in cols)
+                   + "</tr>" for tid, e in errs.items())
+    return (f"<h2>Sensor errors (profiled out per trial, not model parameters)</h2>"
+            f"<table><tr><th>trial</th>{head}</tr>{rows}</table>")
+
+
 def _page(result, figs) -> str:
     """The report's HTML: the summary, the parameter table, the weak directions, the figures."""
     rows = []
@@ -147,6 +168,8 @@ table{{border-collapse:collapse}}tr:nth-child(even){{background:#f3f3f3}}img{{ma
 {result.iterations} iteration(s), {'converged' if result.converged else 'NOT converged (iteration limit)'};
 wall time {result.wall_time_s:.1f} s.</p>
 <p>Residual RMS: {html.escape(rms)}</p>
+<p>Against noise alone: {html.escape((getattr(result, "chi_square", {}) or {}).get("verdict", "not computed"))}</p>
+{_sensor_table(result)}
 <h2>Parameters (95 % intervals from {html.escape(method)})</h2>
 <table><tr><th>parameter</th><th>value</th><th>95 % interval</th><th>unit</th></tr>{''.join(rows)}</table>
 <h2>Identifiability</h2><p>Weak directions of the Fisher information (relative units):</p><ul>{weak}</ul>

@@ -18,6 +18,9 @@ Residuals of a trial: simulated minus measured d1-d3 [m] and T1-T5 [N*m],
 each divided by its noise level, at the measured sample times shifted by the
 trial's channel delays (``offset.draw_wire_s``, ``offset.torque_s``):
 a channel that lags by ``tau`` shows at time ``t`` what happened at ``t - tau``.
+The simulated readings carry the sensors' own errors -- an offset per torque sensor
+and trial, a gain per draw-wire sensor and trial -- profiled out in closed form
+(:func:`sensor_errors`, variable projection).
 The drives follow the measured angles plus the feed-forward of their PD loop's
 tracking error (:func:`drive_feedforward_basis`), so that the simulated joints do
 not lag the measured ones.
@@ -57,6 +60,9 @@ class TrialData:
     base: params.Params            # the trial's participant's fixed parameters (anthropometrics, set-up)
     ff_e: jax.Array | None = None    # (4, T_sim, 5) drive feed-forward basis (see ``drive_feedforward_basis``)
     ff_ed: jax.Array | None = None   # (4, T_sim, 5) its time derivative
+    sensor_model: jax.Array | None = None
+    # (2,) which sensor errors are profiled (``sensor_errors``): [torque offsets (1) or not (0), precision
+    # 1/sd^2 of the draw-wire gains' prior around 1 (0: gains not fitted)]; None: neither
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,13 +216,41 @@ class TrialPrelude:
         return tuple(x[self.off_pos[n]] if n in self.off_pos else 0.0 for n in OFFSET_NAMES)
 
     def measurement_residual(self, x, trial: TrialData, time_s, qpos, torque_nm, xp=jnp):
-        """Simulated minus measured d1-d3 and T1-T5 at the measured (delayed) times, weighted: (M*8,)."""
+        """Simulated minus measured readings of d1-d3 and T1-T5 at the measured (delayed) times, weighted:
+        (M*8,).  The simulated readings carry the sensor errors that fit best (:func:`sensor_errors`)."""
         tau_d, tau_t = self.offsets(x)
         d_sim = _interp(trial.t_meas - tau_d, time_s, qpos[:, self.slider_q], xp)
         t_sim = _interp(trial.t_meas - tau_t, time_s, torque_nm, xp)
-        r_d = (d_sim - trial.d_meas) * trial.d_weight
-        r_t = (t_sim - trial.t2_meas) * trial.t_weight
+        gain, offset = sensor_errors(trial, d_sim, t_sim, xp)
+        r_d = (gain * d_sim - trial.d_meas) * trial.d_weight
+        r_t = (t_sim + offset - trial.t2_meas) * trial.t_weight
         return xp.concatenate([r_d.ravel(), r_t.ravel()])
+
+
+def sensor_errors(trial: TrialData, d_sim, t_sim, xp=jnp):
+    """The sensor errors that fit a trial best at this simulation: ``(gain (3,), offset (5,))``.
+
+    A torque sensor reads ``T + offset`` (a bias left after taring, ``experiments/sensors.py``), a
+    draw-wire sensor ``gain * d`` (zeroed at the strapping pose: no offset).  Both enter the
+    residual linearly, so they are eliminated in closed form (variable projection): the offset is
+    the weighted mean of measured minus simulated torque, the gain the weighted least-squares ratio
+    of measured to simulated displacement with the datasheet's prior around 1 (precision
+    ``trial.sensor_model[1]``: a locked slider hardly moves and would otherwise fit its noise with
+    any gain).  The fit's unknowns then see the residual at the best sensor errors, their Jacobian
+    (exact or by central differences of this residual) is the projected one, and the intervals
+    account for the eliminated parameters.  (The gain's prior row is not added to the cost: with
+    the datasheet's 0.1 % it moves the cost by less than one unit.)  ``(1, 0)`` where
+    ``trial.sensor_model`` is None or switches them off; channels without weight get ``(1, 0)``.
+    """
+    if trial.sensor_model is None:
+        return 1.0, 0.0
+    on, lam = trial.sensor_model[0], trial.sensor_model[1]
+    wd2, wt2 = trial.d_weight ** 2, trial.t_weight ** 2
+    n_t = xp.sum(wt2, axis=0)
+    offset = on * xp.sum(wt2 * (trial.t2_meas - t_sim), axis=0) / xp.where(n_t > 0, n_t, 1.0)
+    den = xp.sum(wd2 * d_sim * d_sim, axis=0) + lam
+    gain = xp.where(lam > 0, (xp.sum(wd2 * d_sim * trial.d_meas, axis=0) + lam) / xp.where(lam > 0, den, 1.0), 1.0)
+    return gain, offset
 
 
 def trial_prelude(sim: Simulator, layout: FitLayout) -> TrialPrelude:

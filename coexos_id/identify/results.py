@@ -40,6 +40,8 @@ class FitResult:
     residuals_by_trial: np.ndarray
     trials: list[RawTrial]
     uncertainty: dict = dataclasses.field(default_factory=dict)   # how the intervals were made (see fit/README.md)
+    sensor_errors: dict = dataclasses.field(default_factory=dict)  # trial id -> profiled sensor errors (sensor_error_table)
+    chi_square: dict = dataclasses.field(default_factory=dict)     # the cost against noise alone (chi_square_check)
 
 
 def residual_rms(r_t: np.ndarray, batch: TrialData, cfg: FitConfig) -> dict[str, float]:
@@ -54,13 +56,63 @@ def residual_rms(r_t: np.ndarray, batch: TrialData, cfg: FitConfig) -> dict[str,
     return out
 
 
+def sensor_error_table(layout: FitLayout, gains: np.ndarray, offsets: np.ndarray, cfg: FitConfig) -> dict:
+    """Per trial the sensor errors the fit profiled out (``residuals.sensor_errors``): torque offsets [N*m]
+    and draw-wire gains, by channel; only those the recipe fits."""
+    out = {}
+    for tid, g, o in zip(layout.trials, gains, offsets):
+        entry = {}
+        if cfg.torque_offsets:
+            entry["torque_offset_nm"] = {f"T{i + 1}": float(v) for i, v in enumerate(o)}
+        if cfg.draw_wire_gain_sd > 0:
+            entry["draw_wire_gain"] = {f"d{i + 1}": float(v) for i, v in enumerate(g)}
+        out[tid] = entry
+    return out
+
+
+def chi_square_check(r_t: np.ndarray, batch: TrialData, n_unknowns: int, cfg: FitConfig) -> dict:
+    """The weighted cost at the optimum against what the stated noise alone gives, with a verdict.
+
+    With white noise of the stated levels, ``chi2 = sum r^2`` over the weighted samples follows a
+    chi-square distribution with ``nu = samples - fitted - profiled sensor errors`` degrees of
+    freedom (mean ``nu``, sd ``sqrt(2 nu)``).  "Noise alone" within 3 sd or within 10 % of ``nu``
+    (with thousands of samples 3 sd is 5 %, finer than the model reproduces noise: the drives'
+    feed-forward is built from the measured torques and takes up part of their noise, the torques'
+    mean square is 0.8-0.9 at the truth); above that, model error (or noise levels understated);
+    below, the noise levels are overstated.  Per channel group, the mean square of the weighted
+    residuals (1 for noise alone).
+    """
+    n_t, m = batch.t_meas.shape
+    rd = r_t[:, : m * 3].reshape(n_t, m, 3)[batch.d_weight > 0]
+    rt = r_t[:, m * 3:].reshape(n_t, m, 5)[batch.t_weight > 0]
+    chi2 = float(rd @ rd + rt @ rt)
+    profiled = n_t * (5 * cfg.torque_offsets + 3 * (cfg.draw_wire_gain_sd > 0))
+    nu = max(rd.size + rt.size - n_unknowns - profiled, 1)
+    ratio, z = chi2 / nu, (chi2 - nu) / math.sqrt(2.0 * nu)
+    groups = {"d": float(np.mean(rd ** 2)) if rd.size else None, "T": float(np.mean(rt ** 2)) if rt.size else None}
+    by = ", ".join(f"{k} {v:.3g}" for k, v in groups.items() if v is not None)
+    if abs(z) <= 3.0 or abs(ratio - 1.0) <= 0.1:
+        verdict = (f"noise alone: chi^2 = {chi2:.0f} for {nu} degrees of freedom ({ratio:.3f} of its expected "
+                   f"value, {z:+.1f} sd); no model error is detectable at the stated noise levels")
+    elif z > 0:
+        verdict = (f"model error (or noise levels stated too low): chi^2 = {chi2:.0f} is {ratio:.2f} times its "
+                   f"expected {nu} ({z:+.0f} sd); the residuals are {math.sqrt(ratio):.2f}x the stated noise "
+                   f"(mean square per group: {by})")
+    else:
+        verdict = (f"noise levels stated too high: chi^2 = {chi2:.0f} is {ratio:.2f} of its expected {nu} "
+                   f"({z:+.0f} sd); the residuals are {math.sqrt(ratio):.2f}x the stated noise (mean square per "
+                   f"group: {by}); state the sensors' levels, or leave them out of the recipe to have them estimated")
+    return {"chi2": chi2, "dof": int(nu), "ratio": ratio, "z": z, "mean_square": groups, "verdict": verdict}
+
+
 def results_document(result: FitResult, cfg: FitConfig) -> dict:
     """params.json: a complete parameter set (device + cohort-mean participant values) with 95 % CIs.
 
     ``parameters`` loads with ``paramfile.load`` (extra keys are ignored there).
     ``participants`` holds each participant's fitted values and intervals, ``trials`` the channel
-    delays fitted per trial, ``cohort`` the mean and spread of every participant parameter (the
-    prior of the new-patient workflow, :func:`load_prior`), the rest is diagnostics.
+    delays fitted per trial, ``sensor_errors`` the sensor offsets and gains profiled out per trial,
+    ``cohort`` the mean and spread of every participant parameter (the prior of the new-patient
+    workflow, :func:`load_prior`), the rest is diagnostics (``chi_square``: :func:`chi_square_check`).
     """
     lay = result.layout
     lo, hi = result.ci95
@@ -94,11 +146,12 @@ def results_document(result: FitResult, cfg: FitConfig) -> dict:
     return {
         "format": params.FORMAT, "version": params.FORMAT_VERSION, "parameters": params_out,
         "participants": per_part, "cohort": cohort, "trials": per_trial,
+        "sensor_errors": result.sensor_errors,
         "diagnostics": {
             "iterations": result.iterations, "converged": result.converged,
             "cost_history": result.cost_history, "wall_time_s": result.wall_time_s,
             "residual_rms": result.residual_rms, "trials": [t.trial_id for t in result.trials],
-            "uncertainty": result.uncertainty,
+            "uncertainty": result.uncertainty, "chi_square": result.chi_square,
             "identifiability": {"singular_values": [float(s) for s in result.singular_values],
                                 "weak_directions": result.identifiability},
             "config": dataclasses.asdict(cfg),

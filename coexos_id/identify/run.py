@@ -31,7 +31,7 @@ from coexos_id.identify import optimize, shooting, uncertainty
 from coexos_id.identify.config import FitConfig, FitError
 from coexos_id.identify.problem import FitProblem, RawTrial, build_problem
 from coexos_id.identify.residuals import TrialData, dphys_du, to_physical
-from coexos_id.identify.results import FitResult, residual_rms
+from coexos_id.identify.results import FitResult, chi_square_check, residual_rms, sensor_error_table
 from coexos_id.model import params
 from coexos_id.physics.sim import Simulator
 
@@ -78,7 +78,8 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params | Non
         start, shooting_info = multiple_shooting(pb, cfg, start)
     fit = optimise(pb, cfg, start, checkpoint, progress)
     first_stage = None
-    cfg2 = reweighted_config(cfg, fit.state, pb.batch) if cfg.reweight_channels else None
+    reweight = cfg.reweight_channels or cfg.estimate_displacement_noise or cfg.estimate_torque_noise
+    cfg2 = reweighted_config(cfg, fit.state, pb.batch) if reweight else None
     if cfg2 is not None:
         first_stage, pb = fit, build_problem(trials, cfg2, **setup, u_start=fit.state.u, reuse=pb)
         fit = optimise(pb, cfg2, Start(pb.u0, cfg2.lambda0, [], 0), None, progress)
@@ -164,19 +165,22 @@ def optimise(pb: FitProblem, cfg: FitConfig, start: Start, checkpoint: Path | No
 
 
 def reweighted_config(cfg: FitConfig, st: optimize.OptimizerState, batch: TrialData) -> FitConfig | None:
-    """The recipe with the noise levels the residuals at ``st`` show, where they are above the recipe's
+    """The recipe with the noise levels the residuals at ``st`` show, where they differ from the recipe's
     by more than 5 % (two-stage, feasible weighted least squares); None where it needs no second stage.
 
     The recipe's noise levels are a guess; where the residuals at the optimum say otherwise (model
     error counts as noise here), the refit weighs each group of channels at what it is worth and the
-    intervals carry the misfit.
+    intervals carry the misfit.  ``reweight_channels`` only raises a level (a stated level is a floor);
+    an estimated one (``estimate_*_noise``: the recipe did not state it) follows the residuals both ways.
     """
     s_d, s_t = noise_scale(st.aux, batch)
     if max(abs(math.log(s_d)), abs(math.log(s_t))) <= math.log(1.05):
         return None
+    scale = lambda s, estimated: s if estimated else (max(s, 1.0) if cfg.reweight_channels else 1.0)
     cfg2 = dataclasses.replace(cfg, reweight_channels=False, shooting_segments=1,
-                               displacement_noise_m=cfg.displacement_noise_m * max(s_d, 1.0),
-                               torque_noise_nm=cfg.torque_noise_nm * max(s_t, 1.0))
+                               estimate_displacement_noise=False, estimate_torque_noise=False,
+                               displacement_noise_m=cfg.displacement_noise_m * scale(s_d, cfg.estimate_displacement_noise),
+                               torque_noise_nm=cfg.torque_noise_nm * scale(s_t, cfg.estimate_torque_noise))
     if (cfg2.displacement_noise_m, cfg2.torque_noise_nm) == (cfg.displacement_noise_m, cfg.torque_noise_nm):
         return None
     log.info("reweighting: residuals at %.3g x (d) and %.3g x (T) the recipe's noise; continuing "
@@ -240,7 +244,8 @@ def package(pb: FitProblem, cfg: FitConfig, st: optimize.OptimizerState, J: np.n
     s, weak = uncertainty.identifiability(J / np.where(dxdu == 0, 1.0, dxdu)[None, :], pb.layout.labels(), x)
     return FitResult(pb.layout, u, x, ci, cov, cov / np.outer(sd, sd), st.history, st.iterations, st.converged,
                      residual_rms(st.aux, pb.batch, cfg), weak, s, 0.0, pb.params_by_participant(x), st.aux,
-                     pb.trials, info)
+                     pb.trials, info, sensor_error_table(pb.layout, *pb.sensor_errors(u), cfg),
+                     chi_square_check(np.asarray(st.aux), pb.batch, pb.layout.size, cfg))
 
 
 def progress_bar(total: int, enabled: bool | None):

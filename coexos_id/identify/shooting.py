@@ -139,9 +139,14 @@ def lift(pb: FitProblem, u0: np.ndarray, n_seg: int, fd_step: float) -> Lifted:
     """The multiple-shooting form of a :class:`FitProblem` around ``u0``, in the problem's simulation settings.
 
     ``V`` scales the segment starts: ``Z = Z0 + scale * V`` with ``Z0`` from :func:`make_segment_functions`'
-    ``starts`` at ``u0`` and the measured d1-d3 written in (``V = 0`` in ``w0``).
+    ``starts`` at ``u0`` and the measured d1-d3 written in (``V = 0`` in ``w0``).  The sensor errors are
+    not profiled in this stage: a torque offset is a mean over the whole trial, so every segment's start
+    would move every segment's rows and the lifted Jacobian's colouring (one segment per column group)
+    would not hold; the single-shooting stage that follows profiles them.
     """
-    sim, layout, batch = pb.sim, pb.layout, pb.batch
+    sim, layout = pb.sim, pb.layout
+    batch = pb.batch if pb.batch.sensor_model is None else \
+        dataclasses.replace(pb.batch, sensor_model=np.zeros_like(pb.batch.sensor_model))
     seg = Segmentation.of(sim, int(batch.q_ref.shape[1]), n_seg)
     residual, starts = make_segment_functions(sim, layout, pb.sim_config, seg)
     lanes = jax.jit(jax.vmap(jax.vmap(residual), in_axes=(0, 0, None)))
