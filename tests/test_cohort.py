@@ -212,7 +212,9 @@ def test_simulate_cohort_command_refuses_to_overwrite(cohorts, tmp_path, capsys)
     argv = ["simulate-cohort", "--participants", "1", "--seed", "11", "--out", str(out), "--backend", "native"]
     assert cli.main(argv) == 2
     assert "--overwrite" in capsys.readouterr().err
-    assert cli.main(["simulate-cohort", "--participants", "0", "--seed", "1", "--out", str(tmp_path)]) == 2
+    with pytest.raises(SystemExit) as e:              # argparse's usage error: exit 2, the option named
+        cli.main(["simulate-cohort", "--participants", "0", "--seed", "1", "--out", str(tmp_path)])
+    assert e.value.code == 2 and "--participants: 0 is outside 1..10000" in capsys.readouterr().err
 
 
 def test_plot_command_writes_a_png(cohorts, tmp_path):
