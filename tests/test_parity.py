@@ -3,7 +3,7 @@
 Experiments I-IV and IV released (one cuff or both, the passive joints released or locked), every
 phase of the protocol (settle, ramps, holds, return) at 60 deg/s with short holds (3.85 s; the
 paper's 16.5 s timing costs MJX minutes on a CI core and exercises nothing more), on the right arm,
-and III and IV released on the left (the mirrored model).  Relative to each quantity's largest
+and III, IV locked and IV released on the left (the mirrored model).  Relative to each quantity's largest
 magnitude over the trial:
 
 * **Step by step over the whole trial**: from native's state at the start of every log interval
@@ -37,7 +37,7 @@ SENSITIVITY_FACTOR = 10.0      # free-running deviation / one-ulp sensitivity: m
 CASES = (("I", {}), ("II", {}), ("III", {}), ("IV", {}), ("IV", {"released": True}))
 IDS = ("I", "II", "III", "IV-locked", "IV-released")
 FAST = {"speed_deg_s": 60.0, "settle_s": 0.1, "hold_s": 0.2}
-LEFT = (2, 4)       # the left arm: III and IV released (the mirrored model, both cuffs, passive joints free)
+LEFT = (2, 3, 4)    # the left arm (the mirrored model): III, IV locked and IV released
 FREE = (2, 3)       # III (rounding-sensitive) and IV locked (not) also run free on MJX
 FIELDS = ("qpos", "qvel", "torque_sensor_nm", "tissue_force_n")
 
