@@ -101,11 +101,11 @@ def experiment_iv_set(**kw) -> dict[str, TrialSpec]:
             "released": experiment("IV", released=True, **kw)}
 
 
-def _min_jerk(s):
+def min_jerk(s):
     return 10 * s**3 - 15 * s**4 + 6 * s**5
 
 
-def _min_jerk_rate(s):
+def min_jerk_rate(s):
     return 30 * s**2 - 60 * s**3 + 30 * s**4
 
 
@@ -122,8 +122,8 @@ def elevation_profile(spec: TrialSpec, dt: float):
     for k, (dur, x0, x1) in enumerate(segments):
         n = max(int(round(dur / dt)), 1)
         s = np.arange(n) / n
-        phis.append(x0 + (x1 - x0) * _min_jerk(s))
-        rates.append((x1 - x0) / dur * _min_jerk_rate(s) if dur > 0 else np.zeros(n))
+        phis.append(x0 + (x1 - x0) * min_jerk(s))
+        rates.append((x1 - x0) / dur * min_jerk_rate(s) if dur > 0 else np.zeros(n))
         phases.append(np.full(n, k))
     return np.concatenate(phis), np.concatenate(rates), np.concatenate(phases)
 
@@ -132,8 +132,11 @@ def reference(spec: TrialSpec, dt: float):
     """Reference of the five active joints at the simulation rate.
 
     Returns ``(q_ref (T, 5) [rad], qd_ref (T, 5) [rad/s], phase (T,))``: R1 = plane,
-    R2 = elevation, R3 = 0, R4 = 180 deg - alpha (flexion), R5 = 0.
+    R2 = elevation, R3 = 0, R4 = 180 deg - alpha (flexion), R5 = 0.  Any other trial (a session's,
+    ``session_plan.SessionTrial``) gives its own ``reference(dt)``.
     """
+    if not isinstance(spec, TrialSpec):
+        return spec.reference(dt)
     phi, rate, phase = elevation_profile(spec, dt)
     q = np.zeros((phi.size, 5))
     qd = np.zeros_like(q)
