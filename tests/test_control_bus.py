@@ -18,6 +18,7 @@ from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
 from coexos_id.control.safety import Fault
 from coexos_id.control.session import SessionConfig, run_session
 from coexos_id.control.sim.faults import FaultSpec
+from coexos_id.control.task_limits import TaskProfile
 from coexos_id.experiments import protocol
 
 SPEC = protocol.experiment("IV", plane_deg=90.0)
@@ -28,7 +29,9 @@ T_FAULT = 0.4                     # s of SYNC time: the drives are enabled from 
 def fast():
     """The default profile with short start-up phases (the limits and watchdogs are the real ones)."""
     p = load_profile(DEFAULT_PROFILE, real_bus=False)
-    return dataclasses.replace(p, safety=dataclasses.replace(p.safety, rest_check_s=0.1, soft_start_s=0.1))
+    # the tasks are fast to keep the tests short: beyond the comfort limits ([task]), within the drives'
+    return dataclasses.replace(p, safety=dataclasses.replace(p.safety, rest_check_s=0.1, soft_start_s=0.1),
+                               task=TaskProfile(speed_max_deg_s=120.0, acceleration_max_deg_s2=1000.0))
 
 
 def run(tmp_path, profile, on_ready=None, **kw):

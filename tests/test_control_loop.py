@@ -14,6 +14,7 @@ from coexos_id.control import canlog, cia402
 from coexos_id.control.profile import DEFAULT_PROFILE, load_profile
 from coexos_id.control.session import SessionConfig, run_session
 from coexos_id.control.sim.faults import FaultSpec
+from coexos_id.control.task_limits import TaskProfile
 from coexos_id.data import trialio
 from coexos_id.experiments import protocol
 from coexos_id.model import names
@@ -24,7 +25,9 @@ SPEC = protocol.experiment("IV", released=True, speed_deg_s=40.0, settle_s=0.1, 
 @pytest.fixture(scope="module")
 def fast():
     p = load_profile(DEFAULT_PROFILE, real_bus=False)
-    return dataclasses.replace(p, safety=dataclasses.replace(p.safety, rest_check_s=0.1, soft_start_s=0.1))
+    # the tasks are fast to keep the tests short: beyond the comfort limits ([task]), within the drives'
+    return dataclasses.replace(p, safety=dataclasses.replace(p.safety, rest_check_s=0.1, soft_start_s=0.1),
+                               task=TaskProfile(speed_max_deg_s=120.0, acceleration_max_deg_s2=1000.0))
 
 
 _AUDIT = {"thread": None, "opened": []}

@@ -14,6 +14,10 @@ from coexos_id.cli.trial_options import add_trial_arguments, trial_from_args
 MAX_ANGLES = 100_000
 
 
+class _Default(float):
+    """An option's default value, told apart from the same value given on the command line."""
+
+
 def _range(text: str) -> np.ndarray:
     """``START:STOP:STEP`` [deg] -> the angles (argparse type; bad text is a usage error naming --phi)."""
     try:
@@ -72,14 +76,31 @@ def register(sub) -> None:
     p.add_argument("--overwrite", action="store_true", help="with --defaults: replace FILE.json if it exists")
     p.set_defaults(run=run_params)
 
-    p = sub.add_parser("simulate", help="simulate one trial of the paper's protocol and write it",
+    p = sub.add_parser("simulate", help="simulate one trial of the paper's protocol, or a session file as a "
+                                        "dataset, and write it",
                        description="Simulate one trial of the paper's protocol (Experiments I-IV) with the "
-                                   "default or given parameters and write it as a trial file (Parquet).")
+                                   "default or given parameters and write it as a trial file (Parquet).  With "
+                                   "--session FILE.toml (coexos-id design): every trial of the session for one "
+                                   "participant (P01: the parameters' set-up), through the sensor models (noise, "
+                                   "biases, delays), written as a dataset folder that `validate` accepts and `fit` "
+                                   "fits.")
     add_trial_arguments(p)
-    p.add_argument("--x64", action="store_true", help="simulate in float64 (MJX; the native engine always is)")
+    p.set_defaults(experiment=None)             # "I" unless --session gives the task (then none may be given)
+    for a in p._actions:                        # a default --speed is told from a given one
+        if a.dest == "speed":
+            a.default = _Default(a.default)
+    p.add_argument("--session", type=Path, default=None, metavar="FILE.toml",
+                   help="simulate every trial of this session file into the dataset folder --out DIR, instead "
+                        "of one paper trial (--experiment ... --speed)")
+    p.add_argument("--seed", type=number("seed", lo=0, hi=2**63 - 1, integer=True), default=0,
+                   help="with --session: seed of the sensor models' noise, biases and delays (default %(default)s)")
+    p.add_argument("--x64", action="store_true", help="simulate in float64 (MJX; the native engine always is; "
+                                                      "--session always does)")
     add_backend_argument(p)
-    p.add_argument("--out", type=Path, required=True, metavar="TRIAL.parquet", help="the trial file to write")
-    p.add_argument("--overwrite", action="store_true", help="replace TRIAL.parquet if it exists")
+    p.add_argument("--out", type=Path, required=True, metavar="TRIAL.parquet",
+                   help="the trial file to write (with --session: the dataset folder DIR)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace TRIAL.parquet if it exists (with --session: a dataset folder this command wrote)")
     p.set_defaults(run=run_simulate)
 
     p = sub.add_parser("demo", help="end-to-end run on the bundled data: fit a participant, report, control",
@@ -126,11 +147,14 @@ def run_params(args) -> int:
 
 
 def run_simulate(args) -> int:
+    if args.session is not None:
+        return run_simulate_session(args)
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=args.x64)
     from coexos_id.cli.errors import UserError
     from coexos_id.data import trialio
     from coexos_id.experiments import simulate as experiments
+    args.experiment = args.experiment or "I"
     if args.out.exists() and not args.overwrite:
         raise UserError(f"{args.out} exists; pass --overwrite to replace it")
     spec, p = trial_from_args(args)
@@ -144,6 +168,35 @@ def run_simulate(args) -> int:
     for line in experiments.summarize(sim, traj, phase).lines():
         print(line)
     print(f"wrote {args.out} ({traj.time_s.size} samples at {1 / sim.log_dt:g} Hz)")
+    return 0
+
+
+def run_simulate_session(args) -> int:
+    from coexos_id import jaxsetup
+    jaxsetup.configure(x64=True)
+    from coexos_id.cli.errors import UserError
+    from coexos_id.data import cohort, session_dataset
+    from coexos_id.experiments import session_plan
+    from coexos_id.model import paramfile, params
+    given = [o for o, v in (("--experiment", args.experiment), ("--plane", args.plane), ("--elbow", args.elbow))
+             if v is not None] + (["--released"] if args.released else []) + (
+        [] if isinstance(args.speed, _Default) else ["--speed"])
+    if given:
+        raise UserError(f"--session gives the trials; {', '.join(given)} cannot be used with it")
+    try:
+        session = session_plan.load_session(args.session)
+    except session_plan.SessionError as e:
+        raise UserError(str(e)) from None
+    p = paramfile.load(args.params) if args.params else params.default_params()
+    try:
+        out = session_dataset.simulate_session(
+            session, p, args.out, session_file=args.session.name, side=args.side, seed=args.seed,
+            backend=args.backend, overwrite=args.overwrite, params_file=str(args.params or "defaults"),
+            progress=cohort.stderr_progress)
+    except (ValueError, FloatingPointError) as e:
+        raise UserError(str(e)) from None
+    print(f"wrote {out} (participant P01, {len(session.trials)} trial(s), {session.duration_s:.1f} s; "
+          f"`coexos-id validate {out}`, `coexos-id fit {out}`)")
     return 0
 
 

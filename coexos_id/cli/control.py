@@ -15,12 +15,12 @@ from coexos_id.cli import argtypes
 def _spec_args(p: argparse.ArgumentParser) -> None:
     from coexos_id.experiments import protocol
     g = p.add_argument_group("task (the paper's protocol; also the trial's metadata)")
-    g.add_argument("--experiment", choices=protocol.EXPERIMENTS, default="IV",
-                   help="the paper's experiment the task follows (default: %(default)s)")
+    g.add_argument("--experiment", choices=protocol.EXPERIMENTS, default=None,
+                   help="the paper's experiment the task follows (default: IV)")
     g.add_argument("--plane", type=float, default=None, metavar="DEG", help="elevation plane (default 90)")
     g.add_argument("--elbow", type=float, default=None, metavar="DEG", help="elbow angle alpha (180 = extended)")
     g.add_argument("--released", action="store_true", help="Experiment IV with the passive joints released")
-    g.add_argument("--speed", type=float, default=15.0, metavar="DEG_S", help="mean elevation speed [deg/s] (default: %(default)s)")
+    g.add_argument("--speed", type=float, default=None, metavar="DEG_S", help="mean elevation speed [deg/s] (default: 15)")
     g.add_argument("--spec-json", default=None, help=argparse.SUPPRESS)
 
 
@@ -28,16 +28,53 @@ def _spec(args):
     from coexos_id.cli.errors import UserError
     from coexos_id.experiments import protocol
     if args.spec_json:
-        d = json.loads(args.spec_json)
-        d["locked"], d["strapped"] = tuple(d["locked"]), tuple(d["strapped"])
-        return protocol.TrialSpec(**d)
-    if args.released and args.experiment != "IV":
+        from coexos_id.control.sim.service import spec_from_json
+        try:
+            return spec_from_json(args.spec_json)
+        except (ValueError, TypeError, KeyError) as e:
+            raise UserError(f"--spec-json: not a task ({e})") from None
+    experiment = args.experiment or "IV"
+    if args.released and experiment != "IV":
         raise UserError("--released applies to Experiment IV only")
     try:
-        return protocol.experiment(args.experiment, args.plane, args.elbow,
-                                   released=True if args.released else None, speed_deg_s=args.speed)
+        return protocol.experiment(experiment, args.plane, args.elbow, released=True if args.released else None,
+                                   speed_deg_s=15.0 if args.speed is None else args.speed)
     except ValueError as e:
         raise UserError(str(e)) from None
+
+
+def _session_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("task from a session file (coexos-id design; instead of --experiment ... --speed)")
+    g.add_argument("--session", type=Path, default=None, metavar="FILE.toml",
+                   help="run the trials of a session file: with --sim every trial in order, each into OUT/<trial "
+                        "id>/ with its own locks and straps; on the device one trial at a time (--trial)")
+    g.add_argument("--trial", default=None, metavar="ID",
+                   help="the session's trial to run, into OUT/<ID>/ (required on the device: the locks and straps "
+                        "are changed by hand between trials; default with --sim: every trial)")
+
+
+def _session_trials(args):
+    """``(session file's name, trials to run)`` of ``--session/--trial``, or None without ``--session``."""
+    from coexos_id.cli.errors import UserError
+    from coexos_id.experiments import session_plan
+    if args.session is None:
+        if args.trial is not None:
+            raise UserError("--trial names a trial of a session file: give --session FILE.toml")
+        return None
+    given = [o for o, v in (("--experiment", args.experiment), ("--plane", args.plane), ("--elbow", args.elbow),
+                            ("--speed", args.speed)) if v is not None] + (["--released"] if args.released else [])
+    if given:
+        raise UserError(f"--session gives the task; {', '.join(given)} cannot be used with it")
+    try:
+        session = session_plan.load_session(args.session)
+        if args.trial is not None:
+            return args.session.name, [session.trial(args.trial)]
+    except session_plan.SessionError as e:
+        raise UserError(str(e) if str(e).startswith(str(args.session)) else f"{args.session}: {e}") from None
+    if not args.sim:
+        raise UserError(f"--session on the device needs --trial ID (one of {[t.id for t in session.trials]}): "
+                        "the locks and straps are changed by hand between trials; --sim runs them all")
+    return args.session.name, list(session.trials)
 
 
 def _rt_priority_arg(p) -> None:
@@ -94,7 +131,10 @@ def register(sub) -> None:
 
     p = sub.add_parser("control", help="run the compensating controller on the device (or the simulated device)",
                        description="Every run writes OUT/bus.blf, OUT/trial.parquet (fit data), "
-                                   "OUT/control_log.parquet and OUT/summary.json.  Exit status 0: clean session; "
+                                   "OUT/control_log.parquet and OUT/summary.json (with --session: the same in "
+                                   "OUT/<trial id>/ per trial).  A task beyond the device profile's limits (virtual "
+                                   "walls, speed, acceleration, torque; its [task] table) is refused before anything "
+                                   "starts.  Exit status 0: clean session; "
                                    "2: refused (bad input, profile, bus or nodes); 3: the session ended on a "
                                    "safety event (listed, and in summary.json).")
     p.add_argument("--params", type=Path, default=None, metavar="FILE.json",
@@ -121,6 +161,7 @@ def register(sub) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier session's files in DIR")
     _rt_priority_arg(p)
     _spec_args(p)
+    _session_args(p)
     g = p.add_argument_group("simulation")
     g.add_argument("--sim", action="store_true", help="run against the simulated device instead of the bus")
     g.add_argument("--lockstep", action="store_true",
@@ -200,8 +241,9 @@ def run_control(args) -> int:
     from coexos_id.cli.errors import UserError
     from coexos_id.control.bus import MasterError
     from coexos_id.control.profile import ProfileError
-    from coexos_id.control.session import SessionConfig, run_session
-    spec = _spec(args)
+    from coexos_id.control.session import SessionConfig, run_session, run_trials
+    planned = _session_trials(args)
+    spec = planned[1][0] if planned else _spec(args)
     if args.mode in ("transparent", "resistance") and args.duration is None:
         raise UserError(f"--mode {args.mode} follows the participant, not a reference: give --duration S")
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
@@ -217,30 +259,43 @@ def run_control(args) -> int:
                         side=args.side, realtime=not args.lockstep, seed=args.seed,
                         feedforward=not args.no_feedforward, rt_priority=args.rt_priority)
     what = "simulated device" + (" (lock-step)" if args.lockstep else "") if args.sim else f"{args.interface}:{args.channel}"
-    print(f"control: mode {args.mode} on the {what}; Experiment {spec.experiment} "
-          f"({'released' if not spec.locked else 'locked ' + ','.join(spec.locked)}); Ctrl-C stops cleanly",
-          file=sys.stderr)
+    task = (f"session {planned[0]}, trial(s) {', '.join(t.id for t in planned[1])}" if planned else
+            f"Experiment {spec.experiment} ({'released' if not spec.locked else 'locked ' + ','.join(spec.locked)})")
+    print(f"control: mode {args.mode} on the {what}; {task}; Ctrl-C stops cleanly", file=sys.stderr)
 
     def on_ready(loop):
         signal.signal(signal.SIGINT, lambda *_: loop.request_stop())
         signal.signal(signal.SIGTERM, lambda *_: loop.request_stop())
     try:
+        if planned:
+            results = run_trials(cfg, planned[1], planned[0], on_ready=on_ready,
+                                 on_result=lambda t, res: _report(args, res, f"trial {t.id}: "))
+            if len(results) < len(planned[1]):
+                print(f"stopped after trial {results[-1].summary['session']['trial']}: not run "
+                      f"{[t.id for t in planned[1][len(results):]]}")
+            return 0 if not any(r.summary["safety_events"] for r in results) else 3
         res = run_session(cfg, on_ready=on_ready)
     except (MasterError, ProfileError, PermissionError) as e:
         raise UserError(str(e)) from None
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+    _report(args, res)
+    return 0 if not res.summary["safety_events"] else 3
+
+
+def _report(args, res, head: str = "") -> None:
+    """What a session did, in a few lines on stdout."""
     s = res.summary
     for line in s["safety_events"]:
-        print(f"safety: {line}")
+        print(f"{head}safety: {line}")
     t = s["timing"]
     if t.get("cycles") and args.lockstep:
-        print(f"ran {t['cycles']} cycles of {1e3 / s['sync_hz']:g} ms in lock-step (simulated time, no deadlines)")
+        print(f"{head}ran {t['cycles']} cycles of {1e3 / s['sync_hz']:g} ms in lock-step (simulated time, no deadlines)")
     elif t.get("cycles"):
-        print(f"ran {t['cycles']} cycles at {s['sync_hz']:g} Hz: compute p50 {t['compute_p50_us']:.0f} us, "
+        print(f"{head}ran {t['cycles']} cycles at {s['sync_hz']:g} Hz: compute p50 {t['compute_p50_us']:.0f} us, "
               f"p99 {t['compute_p99_us']:.0f} us, {t['deadline_misses']} deadline misses, {t['stale_cycles']} stale")
     if s.get("refused"):
-        print(f"refused to start: {s['refused']}")
+        print(f"{head}refused to start: {s['refused']}")
     if s.get("bus_log_dropped"):
         print(f"warning: {s['bus_log_dropped']} frames could not be written to bus.blf: {s['bus_log_errors'][:2]}")
     if args.sim and not args.lockstep and any(k in " ".join(s["safety_events"][:3]) for k in
@@ -249,9 +304,8 @@ def run_control(args) -> int:
               "the CPU?); --rt-priority N schedules both first, --lockstep runs the same simulation "
               "deterministically")
     tr = s.get("trial", {})
-    print(f"wrote {res.out_dir}/bus.blf, control_log.parquet, summary.json"
+    print(f"{head}wrote {res.out_dir}/bus.blf, control_log.parquet, summary.json"
           + (f", trial.parquet ({tr['samples']} samples)" if "samples" in tr else f" (no trial: {tr.get('error', 'not enabled')})"))
-    return 0 if not s["safety_events"] else 3
 
 
 def run_sim_device(args) -> int:

@@ -11,13 +11,14 @@ import argparse
 import re
 import sys
 
-from coexos_id.cli import basics, control, data, fit, sweep, view
+from coexos_id.cli import basics, control, data, design, fit, sweep, view
 from coexos_id.cli.errors import UserError
 
 VERB_GROUPS = (
     basics,     # kinematics, params, simulate, demo
     data,       # validate, import-csv, simulate-cohort, plot
     fit,        # fit
+    design,     # design (excitation design: a session file)
     sweep,      # sweep, plot-sweep
     control,    # control, sim-device
     view,       # view (MuJoCo's viewer on the native engine)

@@ -21,6 +21,7 @@ import numpy as np
 from coexos_id.control import schedule
 from coexos_id.control import units
 from coexos_id.control.schedule import frame_bits, schedule_us  # noqa: F401 (re-exported)
+from coexos_id.control.task_limits import TASK_DEFAULTS, TASK_SCHEMA, TaskProfile
 from coexos_id.fileio import read_toml
 from coexos_id.model import names
 
@@ -151,6 +152,7 @@ class DeviceProfile:
     modes: dict[str, ModeProfile]
     draw_wire: DrawWireProfile | None
     estop: EStopProfile | None
+    task: TaskProfile = TaskProfile()         # comfort limits of a task (optional [task]; task_limits.py)
 
     def array(self, field: str) -> np.ndarray:
         """A per-joint field as a (5,) float array, e.g. ``array("torque_limit_nm")``."""
@@ -278,7 +280,7 @@ def load_profile(path: str | Path = DEFAULT_PROFILE, *, real_bus: bool = True) -
         raise ProfileError(f"{path}: no such device profile (the default is {DEFAULT_PROFILE})")
     doc = read_toml(path, "device profile", ProfileError)
     problems: list[str] = []
-    known_tables = {"device", "bus", "safety", "joints", "modes", "draw_wire", "estop"}
+    known_tables = {"device", "bus", "safety", "joints", "modes", "draw_wire", "estop", "task"}
     for key in sorted(set(doc) - known_tables):
         problems.append(f"unknown table [{key}] (known: {', '.join(sorted(known_tables))})")
     dev = _read_table(problems, doc, "device", {"name": (str, None, None), "drive_eds": (str, None, None)})
@@ -310,6 +312,7 @@ def load_profile(path: str | Path = DEFAULT_PROFILE, *, real_bus: bool = True) -
             draw = DrawWireProfile(vals["node_id"], (path.parent / vals["eds"]).resolve(), float(vals["m_per_count"]))
             if not draw.eds.is_file():
                 problems.append(f"[draw_wire] eds = {vals['eds']!r}: no such file next to the profile")
+    task = TaskProfile(**_read_table(problems, doc, "task", TASK_SCHEMA, TASK_DEFAULTS)) if "task" in doc else TaskProfile()
     if "estop" in doc:
         vals = _read_table(problems, doc, "estop", _ESTOP)
         if len(vals) == len(_ESTOP):
@@ -326,7 +329,7 @@ def load_profile(path: str | Path = DEFAULT_PROFILE, *, real_bus: bool = True) -
         raise ProfileError(f"{path}: " + "; ".join(problems))
     profile = DeviceProfile(path=path, name=dev["name"], drive_eds=drive_eds, bus=BusProfile(**bus),
                             safety=SafetyProfile(**safety), joints=tuple(joints), modes=modes,
-                            draw_wire=draw, estop=est)
+                            draw_wire=draw, estop=est, task=task)
     if real_bus:
         check_schedule(profile)
     return profile

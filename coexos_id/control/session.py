@@ -1,7 +1,9 @@
 """A controlled session end to end: profile + parameters -> bus -> loop -> BLF, trial, control log.
 
-Everything that reads or writes files happens here, before and after the loop.  Outputs in
-``out_dir`` (refused if it exists, unless ``overwrite``)::
+Everything that reads or writes files happens here, before and after the loop.  A task the device
+may not run (``task_check``: walls, speed, acceleration, torque) is refused before anything starts.
+:func:`run_trials` runs a session file's trials one after the other, each into ``out_dir/<trial id>/``.
+Outputs in ``out_dir`` (refused if it exists, unless ``overwrite``)::
 
     bus.blf              every frame sent and received (finalised on a clean stop)
     trial.parquet        the session as a trial (trialio), decoded from bus.blf: fit data
@@ -41,7 +43,9 @@ class SessionConfig:
     channel: str = "can0"
     bus_kwargs: tuple = ()                 # extra python-can arguments, (key, value) pairs
     sync_hz: float | None = None
-    spec: object = None                    # protocol.TrialSpec of the task (default: Experiment IV, locked)
+    spec: object = None                    # the task: protocol.TrialSpec or session_plan.SessionTrial
+                                           # (default: Experiment IV, locked)
+    session: tuple[str, str] | None = None  # (session file's name, trial id) of a session's trial: its meta
     participant: str = "relaxed"           # simulation only
     effort: float = 1.0                    # simulation only
     faults: tuple = ()                     # simulation only: sim.faults.FaultSpec
@@ -114,6 +118,7 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
     spec = _spec(cfg)
     profile = _session_profile(cfg)
     p = paramfile.load(cfg.params_path) if cfg.params_path else params_lib.default_params()
+    check_task(cfg, profile, spec, p)            # refused before anything is opened or written
     law = make_law(profile, cfg.mode, p, spec, side=cfg.side, sex=cfg.sex, feedforward=cfg.feedforward)
     law.comp.terms(start_pose(spec), np.zeros(5), n_iter=40)   # solve the model once before the loop
     out = Path(cfg.out_dir)
@@ -158,6 +163,57 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
     _write_control_log(out / "control_log.parquet", result)
     write_json_atomic(out / "summary.json", summary)
     return SessionResult(result, out, summary, device, master)
+
+
+def run_trials(cfg: SessionConfig, trials, session_name: str, *, on_ready=None, on_result=None) -> list[SessionResult]:
+    """A session's trials (``session_plan.SessionTrial``) in order, each into ``cfg.out_dir/<trial id>/``
+    with its own condition.  Every trial's task and folder is checked before the first starts
+    (nothing is written if one is refused); a trial that ends on a safety event or is refused ends
+    the session.  ``on_result(trial, result)`` after each."""
+    from coexos_id.model import paramfile
+    from coexos_id.model import params as params_lib
+    profile = _session_profile(cfg)
+    outs = [Path(cfg.out_dir) / t.id for t in trials]
+    if not cfg.overwrite and (taken := [str(o) for o in outs if o.exists()]):
+        raise FileExistsError(f"{', '.join(taken)} exist(s); pass --overwrite to replace")
+    p = paramfile.load(cfg.params_path) if cfg.params_path else params_lib.default_params()
+    refused = [e for t in trials if (e := task_refusal(dataclasses.replace(cfg, session=(session_name, t.id)),
+                                                        profile, t, p))]
+    if refused:
+        from coexos_id.control.task_check import TaskError
+        raise TaskError("\n".join(refused))
+    results = []
+    for t, out in zip(trials, outs):
+        res = run_session(dataclasses.replace(cfg, profile_path=profile, sync_hz=None, spec=t, out_dir=out,
+                                              session=(session_name, t.id)), on_ready=on_ready)
+        results.append(res)
+        if on_result is not None:
+            on_result(t, res)
+        if res.summary["safety_events"] or res.summary.get("refused"):
+            break
+    return results
+
+
+def check_task(cfg: SessionConfig, profile: DeviceProfile, spec, p) -> None:
+    """Refuse (:class:`task_check.TaskError`) a reference the device may not run: walls, speed,
+    acceleration, torque (``task_check``), over the part of it the run phase covers."""
+    if refusal := task_refusal(cfg, profile, spec, p):
+        from coexos_id.control.task_check import TaskError
+        raise TaskError(refusal)
+
+
+def task_refusal(cfg: SessionConfig, profile: DeviceProfile, spec, p) -> str | None:
+    """Why the device may not run the task of mode ``cfg.mode`` (None: it may; a mode without a
+    reference always may)."""
+    if cfg.mode not in ("passive", "assist"):
+        return None
+    from coexos_id.control.task_check import task_problems
+    problems = task_problems(profile, spec, p, side=cfg.side, sex=cfg.sex, mode=cfg.mode, duration_s=cfg.duration_s)
+    if not problems:
+        return None
+    what = f"trial {cfg.session[1]} of {cfg.session[0]}" if cfg.session else f"Experiment {spec.experiment}"
+    return (f"the task ({what}) is beyond the limits of {profile.path.name}; nothing was started:\n  "
+            + "\n  ".join(problems))
 
 
 def _session_profile(cfg: SessionConfig) -> DeviceProfile:
@@ -270,10 +326,23 @@ def _add_reference(imp, result: RunResult) -> None:
 def _trial_meta(cfg, profile, spec, summary) -> dict:
     return {"experiment": spec.experiment, "plane_deg": spec.plane_deg, "elbow_deg": spec.elbow_deg,
             "locked": list(spec.locked), "strapped": list(spec.strapped), "side": cfg.side,
-            "protocol": dataclasses.asdict(spec), "control_mode": cfg.mode,
+            "protocol": protocol_meta(spec), "control_mode": cfg.mode, **_session_meta(cfg),
             "params_file": str(cfg.params_path) if cfg.params_path else "defaults",
             "simulated": cfg.sim, "participant": cfg.participant if cfg.sim else "real",
             "safety_events": summary["safety_events"]}
+
+
+def protocol_meta(spec) -> dict:
+    """The task as the trial's ``protocol`` metadata: a paper trial's fields, or a session trial's entry
+    as the session file has it (``session_plan.session_document``)."""
+    from coexos_id.experiments import protocol, session_plan
+    if isinstance(spec, protocol.TrialSpec):
+        return dataclasses.asdict(spec)
+    return session_plan.session_document(session_plan.Session((spec,)))["trial"][0]
+
+
+def _session_meta(cfg) -> dict:
+    return {"session": {"file": cfg.session[0], "trial": cfg.session[1]}} if cfg.session else {}
 
 
 def _summary(cfg, profile, spec, result: RunResult, close_problems, t_start, bus_log=None) -> dict:
@@ -282,7 +351,7 @@ def _summary(cfg, profile, spec, result: RunResult, close_problems, t_start, bus
             "channel": cfg.channel, "profile": str(profile.path), "sync_hz": profile.bus.sync_hz,
             "params_file": str(cfg.params_path) if cfg.params_path else "defaults",
             "experiment": spec.experiment, "locked": list(spec.locked), "strapped": list(spec.strapped),
-            "participant": cfg.participant if cfg.sim else None,
+            **_session_meta(cfg), "participant": cfg.participant if cfg.sim else None,
             "faults_injected": [dataclasses.asdict(f) for f in cfg.faults],
             "refused": result.refused, "enabled_cycle": result.enabled_cycle, "run_cycles": result.run_cycles,
             "safety_events": [e.line() for e in result.events], "timing": result.timing(),

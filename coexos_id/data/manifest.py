@@ -19,6 +19,7 @@ from coexos_id import fileio
 from coexos_id.data import trialio
 from coexos_id.data.problems import DatasetError, DatasetProblem
 from coexos_id.data.schema import (
+    DESIGNED,
     EXPERIMENTS,
     FORMAT,
     FORMAT_VERSION,
@@ -266,6 +267,10 @@ def parse_trial(entry: Any, loc: str, where: str,
         problems.append(DatasetProblem(where, f"protocol must be an object of numbers with keys from {PROTOCOL_FIELDS}",
                                 f"{loc}.protocol"))
         proto = {}
+    elif proto and exp == DESIGNED:
+        problems.append(DatasetProblem(where, f"protocol (the paper's timing, {PROTOCOL_FIELDS}) applies to "
+                                       f"experiments I-IV; a {DESIGNED} trial's moves are in its session file",
+                                       f"{loc}.protocol"))
     streams, probs = _streams(entry.get("streams", {}), f"{loc}.streams", where)
     problems += probs
     notes = entry.get("notes", "")

@@ -12,7 +12,10 @@ import types
 MANIFEST = "manifest.json"
 FORMAT = "coexos-id/dataset"
 FORMAT_VERSION = 1
-EXPERIMENTS = ("I", "II", "III", "IV")
+PAPER_EXPERIMENTS = ("I", "II", "III", "IV")      # protocol.EXPERIMENTS: the paper's
+DESIGNED = "designed"                              # session_plan.EXPERIMENT: a session file's trial (design)
+EXPERIMENTS = (*PAPER_EXPERIMENTS, DESIGNED)       # (spelled here so that reading a manifest imports no JAX;
+                                                   # tests/test_session_plan.py checks they agree)
 
 PARTICIPANT_REQUIRED = ("id", "side", "sex", "height_m", "weight_kg", "l0_m")
 # Optional measured set-up of a participant: flat parameter name of each.
@@ -112,7 +115,13 @@ class TrialInfo:
         return 0.0
 
     def spec(self):
-        """The trial as a ``protocol.TrialSpec`` (condition and, for simulated trials, the timing)."""
+        """The trial as a ``protocol.TrialSpec`` (condition and, for simulated trials, the timing); a
+        designed trial as a ``session_plan.SessionTrial`` of its condition at its start pose (its moves
+        are in the trial file's ``protocol`` metadata, not in the manifest)."""
+        if self.experiment == DESIGNED:
+            from coexos_id.experiments import session_plan
+            return session_plan.SessionTrial(self.id, self.locked, self.strapped,
+                                             session_plan.Pose(plane_deg=self.plane_deg, elbow_deg=self.elbow_deg))
         from coexos_id.experiments import protocol
         return protocol.TrialSpec(experiment=self.experiment, plane_deg=self.plane_deg, elbow_deg=self.elbow_deg,
                                   locked=self.locked, strapped=self.strapped, **dict(self.protocol))

@@ -22,9 +22,28 @@ from coexos_id.control.profile import DeviceProfile
 
 
 def start_pose(spec):
-    """The task's first reference pose (5,) [rad]."""
+    """The task's first reference pose (5,) [rad] (a paper trial's or a session trial's)."""
     from coexos_id.experiments import protocol
     return protocol.reference(spec, 0.01)[0][0]
+
+
+def spec_json(spec) -> str:
+    """The task as JSON for the device's own process: a ``protocol.TrialSpec``'s fields, or a session
+    trial as a one-trial session document (``session_plan.session_document``)."""
+    from coexos_id.experiments import protocol, session_plan
+    if isinstance(spec, protocol.TrialSpec):
+        return json.dumps(dataclasses.asdict(spec))
+    return json.dumps(session_plan.session_document(session_plan.Session((spec,))))
+
+
+def spec_from_json(text: str):
+    """:func:`spec_json`'s task back (``ValueError`` naming the problem if it is not one)."""
+    from coexos_id.experiments import protocol, session_plan
+    d = json.loads(text)
+    if isinstance(d, dict) and "trial" in d:
+        return session_plan.parse_session(d, "--spec-json").trials[0]
+    d["locked"], d["strapped"] = tuple(d["locked"]), tuple(d["strapped"])
+    return protocol.TrialSpec(**d)
 
 
 def build_sim_device(profile: DeviceProfile, bus, p, spec, *, side="right", sex="male", participant="relaxed",
@@ -54,7 +73,7 @@ def spawn_sim_device(profile: DeviceProfile, spec, *, params_path=None, particip
     channel = "coexos-sim"
     cmd = [sys.executable, "-m", "coexos_id.cli", "sim-device", "--port", "0", "--channel", channel,
            "--profile", str(profile.path), "--sync-hz", repr(profile.bus.sync_hz),
-           "--spec-json", json.dumps(dataclasses.asdict(spec)), "--participant", participant,
+           "--spec-json", spec_json(spec), "--participant", participant,
            "--effort", repr(effort), "--side", side, "--sex", sex, "--seed", str(seed), "--plant", plant]
     if params_path:
         cmd += ["--params", str(params_path)]
