@@ -166,6 +166,21 @@ def test_control_runs_every_trial_of_a_session_into_its_own_folder(tmp_path, cap
     d_a = trialio.read_trial(out / "A" / "trial.parquet")[0]["d1_m"]
     assert np.ptp(d_a) == 0.0
     assert cli.main(argv) == 2 and "pass --overwrite" in capsys.readouterr().err
+    # The session's logs import and fit like any other trial: add-trial, validate, fit --check.
+    ds = tmp_path / "ds"
+    person = ["--side", "right", "--sex", "male", "--height", "1.77", "--weight", "72", "--l0", "0.18"]
+    for k, t in enumerate(session.trials):
+        extra = person if k == 0 else []
+        assert cli.main(["add-trial", str(out / t.id / "trial.parquet"), "--dataset", str(ds), "--trial-id",
+                         f"S_{t.id}", "--participant", "P01", *extra]) == 0, capsys.readouterr().err
+    assert "session" in capsys.readouterr().out
+    assert cli.main(["validate", str(ds)]) == 0, capsys.readouterr().out
+    assert cli.main(["fit", str(ds), "--check"]) == 0, capsys.readouterr().err
+    assert "2 trial(s) of 1 participant(s)" in capsys.readouterr().out
+    # nothing is replaced without --overwrite, and a file that is not the tool's is refused with its name
+    assert cli.main(["add-trial", str(out / "A" / "trial.parquet"), "--dataset", str(ds), "--trial-id", "S_A",
+                     "--participant", "P01"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
 
 
 def test_control_refuses_a_session_beyond_the_limits_and_bad_options_before_writing(tmp_path, capsys):

@@ -14,6 +14,7 @@ def register(sub) -> None:
     p.set_defaults(run=run_validate)
 
     _add_import_csv(sub)
+    _add_add_trial(sub)
     _add_simulate_cohort(sub)
 
     p = sub.add_parser("plot", help="draw d1-d3 against the elevation angle and the torques of one trial",
@@ -29,7 +30,6 @@ def _add_import_csv(sub) -> None:
     from coexos_id.cli.argtypes import number
     from coexos_id.data.manifest import ELBOW_RANGE_DEG, PLANE_RANGE_DEG
     from coexos_id.experiments import protocol
-    from coexos_id.model import names
 
     p = sub.add_parser("import-csv", help="convert a lab CSV export into a trial of a dataset (mapping file)",
                        description="Convert a lab system's CSV export into a trial file of a dataset through a "
@@ -57,6 +57,13 @@ def _add_import_csv(sub) -> None:
                    help="nominal sample rate (default: from the time column)")
     p.add_argument("--align", action="store_true", help="shift streams whose delay was reliably estimated "
                    "(from a sync column) onto the encoders' clock")
+    _add_participant_options(p)
+    p.set_defaults(run=run_import_csv)
+
+
+def _add_participant_options(p) -> None:
+    from coexos_id.cli.argtypes import number
+    from coexos_id.model import names
     g = p.add_argument_group("a new participant (only if the manifest does not have it)")
     g.add_argument("--side", choices=names.SIDES, help="the arm in the exoskeleton")
     g.add_argument("--sex", choices=names.SEXES, help="for the anthropometric tables (de Leva 1996)")
@@ -64,7 +71,23 @@ def _add_import_csv(sub) -> None:
     g.add_argument("--weight", type=number("kg"), metavar="KG", help="body mass [kg]")
     g.add_argument("--l0", type=number("m"), metavar="M", help="|SG| at phi = 0 [m] (paper: 0.18)")
     p.add_argument("--overwrite", action="store_true", help="replace a trial of the same id")
-    p.set_defaults(run=run_import_csv)
+
+
+def _add_add_trial(sub) -> None:
+    p = sub.add_parser("add-trial", help="add a trial file the tool wrote (a control session's, import-can's) "
+                                         "to a dataset",
+                       description="Add a trial file written by coexos-id (a controlled session's trial.parquet, "
+                                   "import-can's or simulate's output) to a dataset: copied to DIR/trials/ID.parquet "
+                                   "and listed in the manifest with the set-up its metadata records (experiment or "
+                                   "designed session trial, plane, elbow, locks, cuffs, sample rate). Nothing is "
+                                   "written unless the whole trial and the resulting manifest are valid.")
+    p.add_argument("trial", type=Path, metavar="TRIAL", help="the trial file (.parquet)")
+    p.add_argument("--dataset", type=Path, required=True, metavar="DIR", help="dataset to add the trial to "
+                   "(created if missing)")
+    p.add_argument("--trial-id", required=True, metavar="ID", help="the trial's id in the dataset")
+    p.add_argument("--participant", required=True, metavar="ID", help="the participant's id in the manifest")
+    _add_participant_options(p)
+    p.set_defaults(run=run_add_trial)
 
 
 def _add_simulate_cohort(sub) -> None:
@@ -122,9 +145,39 @@ def _names(text: str | None):
     return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
+def _new_participant(args):
+    """The participant the options describe (None without them); all five or none."""
+    from coexos_id.cli.errors import UserError
+    from coexos_id.data import manifest, schema
+    given = [args.side, args.sex, args.height, args.weight, args.l0]
+    if all(v is None for v in given):
+        return None
+    if any(v is None for v in given):
+        raise UserError("a new participant needs all of --side, --sex, --height, --weight and --l0")
+    new = schema.ParticipantInfo(args.participant, args.side, args.sex, args.height, args.weight, args.l0)
+    _, probs = manifest.parse_participant(
+        {"id": new.id, "side": new.side, "sex": new.sex, "height_m": new.height_m,
+         "weight_kg": new.weight_kg, "l0_m": new.l0_m}, "participant", "command line")
+    if probs:
+        raise UserError("; ".join(str(p) for p in probs))
+    return new
+
+
+def run_add_trial(args) -> int:
+    from coexos_id.data import dataset_add
+    new = _new_participant(args)
+    info, meta = dataset_add.add_trial_file(
+        args.trial, lambda setup: dataset_add.ImportRequest(args.dataset, args.trial_id, args.participant, setup,
+                                                            new, overwrite=args.overwrite))
+    what = f"session {meta['session']}" if meta.get("session") else f"Experiment {info.experiment}"
+    print(f"added {args.trial} -> {args.dataset / info.file} ({what}; locked {list(info.locked) or 'none'}, "
+          f"strapped {list(info.strapped)}, {info.sample_rate_hz:g} Hz)")
+    return 0
+
+
 def run_import_csv(args) -> int:
     from coexos_id.cli.errors import UserError
-    from coexos_id.data import csv_import, manifest, schema
+    from coexos_id.data import csv_import
     from coexos_id.experiments import protocol
     kw = {}
     if args.locked is not None:
@@ -138,19 +191,8 @@ def run_import_csv(args) -> int:
                                    released=True if args.released else None, **kw)
     except ValueError as e:
         raise UserError(str(e)) from None
-    given = [args.side, args.sex, args.height, args.weight, args.l0]
-    new = None
-    if any(v is not None for v in given):
-        if any(v is None for v in given):
-            raise UserError("a new participant needs all of --side, --sex, --height, --weight and --l0")
-        new = schema.ParticipantInfo(args.participant, args.side, args.sex, args.height, args.weight, args.l0)
-        _, probs = manifest.parse_participant(
-            {"id": new.id, "side": new.side, "sex": new.sex, "height_m": new.height_m,
-             "weight_kg": new.weight_kg, "l0_m": new.l0_m}, "participant", "command line")
-        if probs:
-            raise UserError("; ".join(str(p) for p in probs))
-    req = csv_import.ImportRequest(args.dataset, args.trial_id, args.participant, spec, new,
-                                     args.sample_rate, args.align, args.overwrite)
+    req = csv_import.ImportRequest(args.dataset, args.trial_id, args.participant, spec, _new_participant(args),
+                                   args.sample_rate, args.align, args.overwrite)
     info, imp = csv_import.import_csv(args.csv, args.mapping, req)
     print(f"imported {args.csv} -> {args.dataset / info.file}: {imp.columns['time_s'].size} samples at "
           f"{imp.sample_rate_hz:g} Hz")

@@ -11,12 +11,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import types
 from pathlib import Path
 
 import numpy as np
 
-from coexos_id.data import datasets, trialio
+from coexos_id.data import trialio
 from coexos_id.data.align import (
     DelayEstimate,
     estimate_delay_motion,
@@ -25,14 +24,10 @@ from coexos_id.data.align import (
     shift_stream,
 )
 from coexos_id.data.csv_mapping import Mapping, read_mapping
-from coexos_id.data.manifest import check_before_write, write_manifest
+from coexos_id.data.dataset_add import ImportRequest, add_trial, check_request
 from coexos_id.data.problems import DatasetError, DatasetProblem
 from coexos_id.data.schema import (
-    MANIFEST,
-    Manifest,
-    ParticipantInfo,
     StreamInfo,
-    TrialInfo,
 )
 from coexos_id.data.validate import check_columns
 
@@ -152,19 +147,6 @@ def _nominal_rate(t: np.ndarray) -> float:
     return float(f"{fs:.6g}")
 
 
-@dataclasses.dataclass(frozen=True)
-class ImportRequest:
-    """Where and as what to store an imported trial."""
-    dataset: Path
-    trial_id: str
-    participant: str
-    spec: object                    # protocol.TrialSpec
-    new_participant: ParticipantInfo | None = None
-    sample_rate_hz: float | None = None
-    align: bool = False
-    overwrite: bool = False
-
-
 def import_csv(csv_path: str | os.PathLike, mapping_path: str | os.PathLike, req: ImportRequest):
     """Convert a CSV export and add it to a dataset (trial file + manifest entry).
 
@@ -173,50 +155,13 @@ def import_csv(csv_path: str | os.PathLike, mapping_path: str | os.PathLike, req
     """
     csv_path = Path(csv_path)
     mapping = read_mapping(mapping_path)
-    root = Path(req.dataset)
-    if (root / MANIFEST).exists():
-        manifest = datasets.load(root, validate_files=False).manifest
-    else:
-        manifest = Manifest((), (), name=root.name)
-    parts = {p.id: p for p in manifest.participants}
-    if req.participant not in parts:
-        if req.new_participant is None:
-            raise DatasetError([DatasetProblem(
-                str(root / MANIFEST), f"unknown participant {req.participant!r}: add it to the manifest, "
-                                               f"or give --side, --sex, --height, --weight and --l0 to create it")],
-                root)
-        parts[req.participant] = req.new_participant
-    elif req.new_participant is not None and req.new_participant != parts[req.participant]:
-        raise DatasetError([DatasetProblem(
-            str(root / MANIFEST), f"participant {req.participant!r} exists with other values; "
-                                           f"leave out the participant options to use it as it is")], root)
-    existing = {t.id: t for t in manifest.trials}
-    if req.trial_id in existing and not req.overwrite:
-        raise FileExistsError(f"trial {req.trial_id!r} is already in {root / MANIFEST}; "
-                              f"pass --overwrite to replace it")
+    check_request(req)
     imp = convert(read_csv(csv_path, mapping), mapping, sample_rate_hz=req.sample_rate_hz, align=req.align,
                   source=str(csv_path))
     if imp.problems:
         raise DatasetError(imp.problems, csv_path)
-    spec = req.spec
-    rel = f"trials/{req.trial_id}.parquet"
-    info = TrialInfo(id=req.trial_id, participant=req.participant, experiment=spec.experiment,
-                              plane_deg=float(spec.plane_deg), elbow_deg=float(spec.elbow_deg),
-                              locked=tuple(spec.locked), strapped=tuple(spec.strapped),
-                              sample_rate_hz=imp.sample_rate_hz, file=rel,
-                              streams=types.MappingProxyType(imp.streams))
-    meta = {"trial": info.id, "participant": info.participant, "experiment": info.experiment,
-            "plane_deg": info.plane_deg, "elbow_deg": info.elbow_deg, "locked": list(info.locked),
-            "strapped": list(info.strapped), "sample_rate_hz": info.sample_rate_hz,
-            "side": parts[req.participant].side, "source": f"coexos-id import-csv {csv_path.name}",
-            "mapping": Path(mapping.path).name,
+    meta = {"source": f"coexos-id import-csv {csv_path.name}", "mapping": Path(mapping.path).name,
             "time_alignment": {s: {**e.as_json(), "applied": imp.applied.get(s, False)}
                                for s, e in imp.estimates.items()},
             "trimmed_rows": list(imp.trimmed_rows)}
-    trials = tuple(info if t.id == info.id else t for t in manifest.trials) if info.id in existing \
-        else manifest.trials + (info,)
-    new = dataclasses.replace(manifest, participants=tuple(parts.values()), trials=trials)
-    check_before_write(new, root / MANIFEST)          # what validate would reject is refused before any write
-    trialio.write_trial(root / rel, imp.columns, meta, overwrite=req.overwrite)
-    write_manifest(root, new, overwrite=True)
-    return info, imp
+    return add_trial(req, imp.columns, imp.sample_rate_hz, meta, imp.streams), imp
