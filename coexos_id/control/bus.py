@@ -9,8 +9,9 @@ after configuration), and the bus log.
 
 Threads: python-can's Notifier thread runs every receive callback; each one is guarded (a raising
 Notifier callback would stop delivery for good) and only stores numbers and flags.  The control
-loop thread calls :meth:`Master.sync`, :meth:`Master.wait_feedback`, :meth:`Master.snapshot` and
-:meth:`Master.command`; none of them does file I/O.  Frames sent and received are handed to
+loop thread calls :meth:`Master.sync` (or, with ``[bus] sync_source = "periodic"``, waits for the
+interface's cyclic SYNC: :meth:`Master.wait_sync`; ``cycle.py``), :meth:`Master.wait_feedback`,
+:meth:`Master.snapshot` and :meth:`Master.command`; none of them does file I/O.  Frames sent and received are handed to
 :class:`buslog.BusLog` through a queue; its writer thread writes the BLF file, finalised by ``close``.
 """
 
@@ -25,6 +26,7 @@ import numpy as np
 
 from coexos_id.control import cia402, units
 from coexos_id.control.buslog import BusLog, LoggingBus
+from coexos_id.control.cycle import CycleClock
 from coexos_id.control.feedback import Feedback, GuardedListener
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.safety import EStopInput, Fault, HeartbeatWatchdog
@@ -59,19 +61,27 @@ class Master:
         self._fb = Feedback(np.zeros(self.n, np.int64), np.zeros(self.n, np.int64), np.zeros(self.n, np.int64),
                             np.zeros(self.n, np.int64), np.full((self.n, 2), -1, np.int64),
                             np.zeros(3, np.int64), -1)
-        self._lock = threading.Lock()
-        self._event = threading.Event()
-        self._cycle = -1
-        self._missing = 0
+        self.clock = CycleClock(2 * self.n)       # the cycle: SYNC index, TPDOs missing (cycle.py)
+        self._lock = self.clock.lock
+        self.periodic_sync = False                # SYNC from the interface's cyclic task (connect)
+        self._sync_running = False
         self._pending: list[tuple[Fault, str | None, str]] = []
         self._heartbeat_task = None
         self.emcy_log: list[tuple[float, str, int, int]] = []
-        self.sync_count = 0
+
+    @property
+    def _cycle(self) -> int:
+        return self.clock.cycle
+
+    @property
+    def sync_count(self) -> int:
+        """SYNCs sent by the loop or seen from the periodic task."""
+        return self.clock.count
 
     def now(self) -> float:
         """The clock of the watchdogs [s]: wall clock, or SYNC time in the lock-step simulation."""
         if self.sync_time:
-            return max(self._cycle, 0) * self.profile.bus.period_s
+            return max(self.clock.cycle, 0) * self.profile.bus.period_s
         return time.perf_counter()
 
     # -- faults from callbacks -----------------------------------------------------------------
@@ -88,7 +98,9 @@ class Master:
     # -- setup ---------------------------------------------------------------------------------
     def connect(self) -> None:
         on_sent = self.bus_log.sent if self.bus_log is not None else None
-        self.network = canopen.Network(LoggingBus(self._raw_bus, on_sent))
+        logged = LoggingBus(self._raw_bus, on_sent)
+        self.network = canopen.Network(logged)
+        self._observe_sync(logged)
         self.network.NOTIFIER_CYCLE = 0.05        # receive timeout per Notifier turn: a prompt disconnect
         if self.bus_log is not None:
             self.network.listeners.append(self.bus_log)
@@ -119,6 +131,25 @@ class Master:
         for cob_id in sorted({j.torque_sensor_cob_id for j in self.joints if j.torque_sensor == "node"}):
             self.network.subscribe(cob_id, self._sensor_node_cb(cob_id))
         self.network.connect()
+
+    def _observe_sync(self, logged: LoggingBus) -> None:
+        """``sync_source = "periodic"``: where the master sees each SYNC of the cyclic task (``cycle.py``).
+        On SYNC time (lock-step simulation) a thread-based timer would run on the wall clock, not the
+        simulation's: there the loop keeps sending SYNC unless the interface has its own cyclic task."""
+        self.periodic_sync = (self.profile.bus.sync_source == "periodic"
+                              and (logged.native_periodic or not self.sync_time))
+        if not self.periodic_sync:
+            return
+        if logged.native_periodic:                # the kernel loops the broadcast manager's frames back
+
+            def on_sync(can_id, data, timestamp) -> None:
+                try:
+                    self.clock.begin()
+                except Exception as e:
+                    self._report(Fault.BUS_ERROR, None, f"SYNC handler failed: {e!r}")
+            self.network.subscribe(cia402.SYNC_COB_ID, on_sync)
+        else:                                     # python-can's sender thread, just before it sends
+            logged.on_sync = self.clock.begin
 
     def _sensor_node_cb(self, cob_id: int):
         """A separate torque-sensor node's PDO: each joint wired to it reads its INTEGER16."""
@@ -273,7 +304,7 @@ class Master:
             def cb(pdo_map) -> None:
                 try:
                     fb.draw_wire_counts[:] = cia402.DRAW_WIRE.unpack_from(pdo_map.data)
-                    fb.draw_wire_cycle = self._cycle
+                    fb.draw_wire_cycle = self.clock.cycle
                 except Exception as e:
                     self._report(Fault.BUS_ERROR, None, f"draw-wire TPDO decode failed: {e!r}")
             return cb
@@ -290,13 +321,7 @@ class Master:
                         fb.torque_permille[i] = b
                 else:
                     fb.position_counts[i], fb.velocity_counts_s[i] = a, b
-                with self._lock:
-                    first = fb.rx_cycle[i, k] != self._cycle
-                    fb.rx_cycle[i, k] = self._cycle
-                    if first:
-                        self._missing -= 1
-                        if self._missing <= 0:
-                            self._event.set()
+                self.clock.received(fb.rx_cycle, i, k)
             except Exception as e:
                 self._report(Fault.BUS_ERROR, self.joints[i].name, f"TPDO{k + 1} decode failed: {e!r}")
         return cb
@@ -329,13 +354,32 @@ class Master:
 
     # -- cyclic --------------------------------------------------------------------------------
     def sync(self, cycle: int) -> None:
-        """Start cycle ``cycle``: send SYNC.  Raises ``can.CanError`` on a send failure."""
-        with self._lock:
-            self._cycle = cycle
-            self._missing = 2 * self.n
-            self._event.clear()
-        self.sync_count += 1
+        """Start cycle ``cycle``: send SYNC (``sync_source = "loop"``).  Raises ``can.CanError`` on a
+        send failure."""
+        self.clock.begin(cycle)
         self.network.sync.transmit()
+
+    def start_sync(self) -> None:
+        """``sync_source = "periodic"``: start the interface's cyclic SYNC (its first frame is cycle 0).
+        Raises ``can.CanError`` when the interface refuses."""
+        if self.periodic_sync and not self._sync_running:
+            self.network.sync.start(self.profile.bus.period_s)
+            self._sync_running = True
+
+    def stop_sync(self) -> None:
+        """Stop the cyclic SYNC (no-op without one)."""
+        if self._sync_running:
+            self._sync_running = False
+            self.network.sync.stop()
+
+    def wait_sync(self, cycle: int, timeout_s: float) -> int | None:
+        """Wait for SYNC ``cycle`` of the cyclic task; the latest SYNC's cycle (above ``cycle``: whole
+        cycles were lost), ``None`` on timeout."""
+        return self.clock.wait_sync(cycle, timeout_s)
+
+    def sync_passed(self, cycle: int) -> bool:
+        """Whether the SYNC after ``cycle``'s was already seen (RPDOs sent now miss their cycle)."""
+        return self.clock.passed(cycle)
 
     def heartbeat(self) -> None:
         """The master's heartbeat from the control loop -- on SYNC time (lock-step simulation) only,
@@ -351,7 +395,7 @@ class Master:
 
     def wait_feedback(self, timeout_s: float) -> bool:
         """Wait until every drive's TPDOs of this cycle arrived; ``False`` on timeout."""
-        return self._event.wait(max(timeout_s, 0.0))
+        return self.clock.wait_feedback(timeout_s)
 
     def snapshot(self) -> Feedback:
         fb = self._fb
@@ -385,6 +429,7 @@ class Master:
         except Exception as e:
             problems.append(f"could not disable the drives on close: {e!r}")
         try:
+            self.stop_sync()
             if self._heartbeat_task is not None:
                 self._heartbeat_task.stop()
         except Exception as e:
