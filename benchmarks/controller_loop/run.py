@@ -23,7 +23,10 @@ A. Timing at 1 kHz over --seconds (60) of wall clock, side by side:
        allowed.  Figures as A2 over the run phase, plus how the session ended.
    A4  (also ``--gaps`` alone) one whole real-time session -- device boot, configure, enable, 10 s
        of run, an injected EMCY (fault phase), shutdown -- and the largest gaps of the master's
-       heartbeat and of SYNC in its bus log, against half the drives' consumer time (0x1016).
+       heartbeat and of SYNC in its bus log, against half the drives' consumer time (0x1016); with
+       the loop's own SYNC (``[bus] sync_source = "loop"``, the default) and with SYNC on the
+       interface's cyclic task (``"periodic"``: here python-can's sender thread, the socketcand
+       client having no kernel cyclic sender).
 
 B. Compensation quality in simulation (lock-step, the native-engine plant with the default parameters as the
    truth and the controller's model): Experiment IV (90 deg plane, elbow extended, 45 -> 120 -> 45 deg
@@ -214,17 +217,20 @@ def realtime_sim_runs(seconds: float) -> dict:
 
 # ---------------------------------------------------------------------------- A4
 
-def session_gaps(seconds: float = 10.0, rt_priority: int | None = None) -> dict:
+def session_gaps(seconds: float = 10.0, rt_priority: int | None = None, sync_source: str = "loop") -> dict:
     """A4: one real-time ``control --sim`` session from boot to shutdown -- the device process boots,
     configure, enable, run ``seconds``, an injected drive EMCY (the fault phase), shutdown -- and the
     largest gaps of the master's heartbeat (0x700 + master id) and of SYNC in its bus log, against
-    the drives' consumer time (0x1016): each must stay below half of it."""
+    the drives' consumer time (0x1016): each must stay below half of it.  ``sync_source``: the
+    profile's ``[bus] sync_source`` ("loop" or "periodic")."""
+    import dataclasses
     from coexos_id.control.buslog import largest_gaps
     from coexos_id.control.profile import load_profile
     from coexos_id.control.session import SessionConfig, run_session
     from coexos_id.control.sim.faults import FaultSpec
     from coexos_id.experiments import protocol
     prof = load_profile(real_bus=False)
+    prof = dataclasses.replace(prof, bus=dataclasses.replace(prof.bus, sync_source=sync_source))
     b = prof.bus
     start_s = prof.safety.rest_check_s * 2 + 0.3                  # rest check and enable, on SYNC time
     fault = FaultSpec.parse(f"emcy@{start_s + seconds:.2f}:R3")
@@ -235,12 +241,13 @@ def session_gaps(seconds: float = 10.0, rt_priority: int | None = None) -> dict:
                                         faults=(fault,)))
         gaps = largest_gaps(Path(tmp) / "s" / "bus.blf", (0x700 + b.master_node_id, 0x080))
     hb, sync = gaps[0x700 + b.master_node_id], gaps[0x080]
-    return {"rt_priority": rt_priority, "consumer_time_ms": b.drive_consumer_timeout_ms,
+    return {"rt_priority": rt_priority, "sync_source": sync_source, "consumer_time_ms": b.drive_consumer_timeout_ms,
             "heartbeat_period_ms": b.master_heartbeat_ms, "sync_period_ms": b.period_s * 1e3,
             "heartbeat_frames": hb["frames"], "heartbeat_largest_gap_ms": 1e3 * (hb["largest_gap_s"] or float("nan")),
             "heartbeat_gap_at_s": hb["at_s"], "sync_frames": sync["frames"],
             "sync_largest_gap_ms": 1e3 * (sync["largest_gap_s"] or float("nan")), "sync_gap_at_s": sync["at_s"],
-            "run_cycles": res.run.run_cycles, "events": res.summary["safety_events"][:3]}
+            "run_cycles": res.run.run_cycles, "skipped_ticks": res.run.skipped_ticks,
+            "events": res.summary["safety_events"][:3], "load_average": _uptime()}
 
 
 def _print_a4(r: dict) -> None:
@@ -348,14 +355,17 @@ def main(argv=None) -> int:
         _print_a3(out["A3"])
     if args.timing or args.gaps or both:
         print("\nA4. a whole real-time session (boot, configure, enable, run 10 s, fault, shutdown): gaps in bus.blf")
-        out["A4"] = {"normal scheduling": session_gaps(10.0)}
+        out["A4"] = {}
         try:
             from coexos_id.control import realtime
             realtime.check_fifo_priority(10)
+            fifo = None
         except PermissionError as e:
-            out["A4"]["--rt-priority 10"] = {"skipped": str(e)}
-        else:
-            out["A4"]["--rt-priority 10"] = session_gaps(10.0, rt_priority=10)
+            fifo = str(e)
+        for source in ("loop", "periodic"):
+            out["A4"][f"sync_source {source}, normal scheduling"] = session_gaps(10.0, sync_source=source)
+            out["A4"][f"sync_source {source}, --rt-priority 10"] = (
+                {"skipped": fifo} if fifo else session_gaps(10.0, rt_priority=10, sync_source=source))
         for name, r in out["A4"].items():
             print(f"  {name}:" + (f" not run ({r['skipped']})" if "skipped" in r else ""))
             if "skipped" not in r:

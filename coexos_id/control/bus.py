@@ -17,33 +17,30 @@ interface's cyclic SYNC: :meth:`Master.wait_sync`; ``cycle.py``), :meth:`Master.
 
 from __future__ import annotations
 
-import threading
 import time
 
 import can
 import canopen
 import numpy as np
 
-from coexos_id.control import cia402, units
-from coexos_id.control.buslog import BusLog, LoggingBus
+from coexos_id.control import bus_layout, cia402
+from coexos_id.control.buslog import BusLog, ChannelTag, LoggingBus
 from coexos_id.control.cycle import CycleClock
+from coexos_id.control.drive_config import MasterError, configure_comm, configure_drive, configure_pdos
 from coexos_id.control.feedback import Feedback, GuardedListener
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.safety import EStopInput, Fault, HeartbeatWatchdog
 from coexos_id.model import names
 
 
-class MasterError(RuntimeError):
-    """The bus or a node is not usable; the message names the node and what to check."""
-
-
 class Master:
     """The controller's end of the bus."""
 
-    def __init__(self, profile: DeviceProfile, bus: can.BusABC, *, bus_log: BusLog | None = None,
+    def __init__(self, profile: DeviceProfile, bus, *, bus_log: BusLog | None = None,
                  estop: EStopInput | None = None, sdo_timeout_s: float = 1.0, sync_time: bool = False):
-        """``sync_time``: watchdogs run on SYNC time (cycle x period) instead of the wall clock --
-        for the lock-step simulation, whose cycles do not take their nominal time."""
+        """``bus``: a python-can bus, or one per channel of the profile's ``[bus] layout`` (a list;
+        ``bus_layout``).  ``sync_time``: watchdogs run on SYNC time (cycle x period) instead of the
+        wall clock -- for the lock-step simulation, whose cycles do not take their nominal time."""
         self.profile = profile
         self.sync_time = sync_time
         self.bus_log = bus_log
@@ -52,8 +49,9 @@ class Master:
         self.joints = profile.joints
         self.n = len(self.joints)
         self.rated = profile.rated_torque_nm
-        self._raw_bus = bus
-        self.network: canopen.Network | None = None
+        self._raw_buses = tuple(bus) if isinstance(bus, (list, tuple)) else (bus,)
+        self.network: canopen.Network | None = None      # the first channel's (draw-wire, e-stop)
+        self.networks: list[canopen.Network] = []        # one per channel
         self.nodes: list[canopen.RemoteNode] = []
         self.draw_node: canopen.RemoteNode | None = None
         n_hb = self.n + (profile.draw_wire is not None)
@@ -66,7 +64,8 @@ class Master:
         self.periodic_sync = False                # SYNC from the interface's cyclic task (connect)
         self._sync_running = False
         self._pending: list[tuple[Fault, str | None, str]] = []
-        self._heartbeat_task = None
+        self._heartbeat_task = None               # the first channel's; the others' in _more_heartbeats
+        self._more_heartbeats: list = []
         self.emcy_log: list[tuple[float, str, int, int]] = []
 
     @property
@@ -96,19 +95,30 @@ class Master:
         return out
 
     # -- setup ---------------------------------------------------------------------------------
-    def connect(self) -> None:
+    def _open_networks(self) -> None:
+        """One canopen network per channel, each on a :class:`LoggingBus` (BLF channel 1, 2)."""
+        want = bus_layout.n_buses(self.profile)
+        if len(self._raw_buses) != want:
+            raise MasterError(f"{self.profile.path}: [bus] layout = {self.profile.bus.layout!r} needs {want} CAN "
+                              f"bus(es), {len(self._raw_buses)} given")
         on_sent = self.bus_log.sent if self.bus_log is not None else None
-        logged = LoggingBus(self._raw_bus, on_sent)
-        self.network = canopen.Network(logged)
-        self._observe_sync(logged)
-        self.network.NOTIFIER_CYCLE = 0.05        # receive timeout per Notifier turn: a prompt disconnect
-        if self.bus_log is not None:
-            self.network.listeners.append(self.bus_log)
-        self.network.listeners.append(GuardedListener(self))
+        for b, raw in enumerate(self._raw_buses):
+            net = canopen.Network(LoggingBus(raw, on_sent, log_channel=b or None))
+            net.NOTIFIER_CYCLE = 0.05             # receive timeout per Notifier turn: a prompt disconnect
+            if self.bus_log is not None:
+                net.listeners.append(ChannelTag(self.bus_log, b or None))
+            net.listeners.append(GuardedListener(self))
+            self.networks.append(net)
+        self.network = self.networks[0]
+        self._observe_sync(self.network.bus)      # the cycle follows the first channel's SYNC
+
+    def connect(self) -> None:
+        self._open_networks()
+        on_bus = bus_layout.joint_buses(self.profile)
         for i, j in enumerate(self.joints):
             node = canopen.RemoteNode(j.node_id, str(self.profile.drive_eds))
             node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
-            self.network.add_node(node)
+            self.networks[on_bus[i]].add_node(node)
             node.nmt.add_heartbeat_callback(self._heartbeat_cb(i))
             node.emcy.add_callback(self._emcy_cb(j.name))
             self.nodes.append(node)
@@ -129,8 +139,10 @@ class Master:
                     self._report(Fault.ESTOP, None, f"e-stop frame handler failed: {e!r}")
             self.network.subscribe(self.profile.estop.cob_id, on_estop)
         for cob_id in sorted({j.torque_sensor_cob_id for j in self.joints if j.torque_sensor == "node"}):
-            self.network.subscribe(cob_id, self._sensor_node_cb(cob_id))
-        self.network.connect()
+            for net in self.networks:             # the sensor node may sit on either channel
+                net.subscribe(cob_id, self._sensor_node_cb(cob_id))
+        for net in self.networks:
+            net.connect()
 
     def _observe_sync(self, logged: LoggingBus) -> None:
         """``sync_source = "periodic"``: where the master sees each SYNC of the cyclic task (``cycle.py``).
@@ -193,8 +205,8 @@ class Master:
     def configure(self) -> None:
         """NMT pre-operational, then every SDO the session relies on; verified by reading back."""
         b = self.profile.bus
-        net = self.network
-        net.nmt.state = "PRE-OPERATIONAL"       # broadcast; nodes left operational by a crash stop their PDOs
+        for net in self.networks:
+            net.nmt.state = "PRE-OPERATIONAL"   # broadcast; nodes left operational by a crash stop their PDOs
         time.sleep(0.02)
         for name, node in self._nodes_with_names():
             try:
@@ -206,97 +218,16 @@ class Master:
             if dev & 0xFFFF != want:
                 raise MasterError(f"{name} (node {node.id}): device type 0x{dev:08X} is not a CiA {want:X} device")
         for j, node in zip(self.joints, self.nodes):
-            self._configure_drive(j, node)
+            configure_drive(self.profile, j, node)
+            self._tpdo_callbacks(node, 2)
         if self.draw_node is not None:
-            self._configure_pdos(self.draw_node, "tpdo", (cia402.DRAW_WIRE_MAPPING,), "draw-wire")
-            self._configure_comm(self.draw_node, "draw-wire")
+            configure_pdos(self.profile, self.draw_node, "tpdo", (cia402.DRAW_WIRE_MAPPING,), "draw-wire")
+            configure_comm(self.profile, self.draw_node, "draw-wire")
+            self._tpdo_callbacks(self.draw_node, 1)
 
-    def _sdo(self, name, node, index, sub=None, value=None):
-        try:
-            var = node.sdo[index] if sub is None else node.sdo[index][sub]
-            if value is None:
-                return var.raw
-            var.raw = value
-            return value
-        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as e:
-            what = f"0x{index:04X}" + (f":{sub}" if sub is not None else "")
-            raise MasterError(f"{name} (node {node.id}): SDO {'read' if value is None else 'write'} of {what} "
-                              f"failed ({e})") from None
-
-    def _configure_comm(self, node, name="node") -> None:
-        b = self.profile.bus
-        self._sdo(name, node, cia402.CYCLE_PERIOD, value=int(round(b.period_s * 1e6)))
-        self._sdo(name, node, cia402.CONSUMER_HEARTBEAT, 1, (b.master_node_id << 16) | b.drive_consumer_timeout_ms)
-        self._sdo(name, node, cia402.PRODUCER_HEARTBEAT, value=b.drive_heartbeat_ms)
-
-    def _configure_drive(self, j, node) -> None:
-        name = j.name
-        modes = self._sdo(name, node, cia402.SUPPORTED_MODES)
-        if not modes & cia402.CST_SUPPORTED_BIT:
-            raise MasterError(f"{name} (node {node.id}): supported drive modes 0x{modes:08X} lack cyclic synchronous "
-                              f"torque (mode 10); this controller needs it")
-        self._check_units(j, node)
-        self._sdo(name, node, cia402.CONTROLWORD, value=cia402.CW_DISABLE_VOLTAGE)
-        self._sdo(name, node, cia402.MODES_OF_OPERATION, value=cia402.CST)
-        self._sdo(name, node, cia402.QUICK_STOP_OPTION, value=2)
-        self._sdo(name, node, cia402.ABORT_CONNECTION_OPTION, value=3)
-        limit = int(min(1000, np.ceil(j.torque_limit_nm / j.rated_torque_nm * 1000)))
-        self._sdo(name, node, cia402.MAX_TORQUE, value=limit)
-        self._sdo(name, node, cia402.TARGET_TORQUE, value=0)
-        self._configure_pdos(node, "tpdo", cia402.tpdo_mapping(j), name)
-        self._configure_pdos(node, "rpdo", cia402.RPDO_MAPPING, name)
-        self._configure_comm(node, name)
-        shown = self._sdo(name, node, cia402.MODES_DISPLAY)
-        if shown != cia402.CST:
-            raise MasterError(f"{name} (node {node.id}): modes of operation display 0x6061 = {shown} after writing "
-                              f"10 (cyclic synchronous torque)")
-
-    def _check_units(self, j, node) -> None:
-        """Read the drive's unit objects the profile relies on (``units.unit_objects``: 0x6076, 0x60A9,
-        0x6075, 0x6091, 0x608F, 0x6090, those its object dictionary has) and refuse any mismatch."""
-        od, name = node.object_dictionary, j.name
-        read = {}
-        for index, sub in units.unit_objects(j):
-            if index not in od or (sub and sub not in od[index]):
-                if index in units.REQUIRED_OBJECTS:
-                    raise MasterError(f"{name} (node {node.id}): the profile states 0x{index:04X} (joints.{name}) but "
-                                      f"the drive's object dictionary {self.profile.drive_eds.name} has no 0x{index:04X}; "
-                                      f"use the drive's own EDS ([device] drive_eds in {self.profile.path}) or remove "
-                                      f"the key")
-                continue
-            read[(index, sub)] = self._sdo(name, node, index, sub if sub else None)
-        problems = units.units_mismatch(j, read)
-        if problems:
-            raise MasterError(f"{name} (node {node.id}): " + "; ".join(problems) + f"; fix [joints.{name}] in "
-                              f"{self.profile.path} or the drive's parameters")
-
-    def _configure_pdos(self, node, which: str, mapping, name: str) -> None:
-        pdo = getattr(node, which)
-        try:
-            for k, pdo_map in pdo.map.items():
-                pdo_map.cob_id = pdo_map.predefined_cob_id
-                pdo_map.clear()
-                if k <= len(mapping):
-                    for index, sub, bits in mapping[k - 1]:
-                        if pdo_map.add_variable(index, sub, bits) is None:
-                            raise MasterError(f"{name}: object 0x{index:04X}:{sub} missing from the EDS")
-                    pdo_map.trans_type = cia402.SYNC_TRANSMISSION
-                    pdo_map.enabled = True
-                    if which == "rpdo" and 5 in pdo_map.com_record.od:    # deadline monitoring: a loop that
-                        pdo_map.event_timer = self.profile.bus.drive_consumer_timeout_ms   # stops its RPDOs stops the drives
-                else:
-                    pdo_map.enabled = False
-                pdo_map.save()
-        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as e:
-            raise MasterError(f"{name} (node {node.id}): PDO configuration failed ({e})") from None
-        if which == "tpdo":
-            codecs = (cia402.DRAW_WIRE,) if name == "draw-wire" else (cia402.TPDO1, cia402.TPDO2)
-        else:
-            codecs = (cia402.RPDO1,)
-        for k, (m, codec) in enumerate(zip(mapping, codecs)):
-            cia402.check_layout(pdo.map[k + 1], m, codec)
-            if which == "tpdo":
-                pdo.map[k + 1].add_callback(self._tpdo_cb(node, k))
+    def _tpdo_callbacks(self, node, n: int) -> None:
+        for k in range(n):
+            node.tpdo.map[k + 1].add_callback(self._tpdo_cb(node, k))
 
     def _tpdo_cb(self, node, k: int):
         fb = self._fb
@@ -329,8 +260,9 @@ class Master:
     def start(self) -> None:
         """Master heartbeat on, every node NMT OPERATIONAL; wait for their heartbeats."""
         b = self.profile.bus
-        self._heartbeat_task = self.network.send_periodic(0x700 + b.master_node_id, [cia402.NMT_OPERATIONAL],
-                                                          b.master_heartbeat_ms * 1e-3)
+        self._heartbeat_task, *self._more_heartbeats = [
+            net.send_periodic(0x700 + b.master_node_id, [cia402.NMT_OPERATIONAL], b.master_heartbeat_ms * 1e-3)
+            for net in self.networks]
         for _, node in self._nodes_with_names():
             node.nmt.state = "OPERATIONAL"
         # On SYNC time (lock-step simulation) heartbeats come with the SYNCs: the loop's watchdog,
@@ -357,20 +289,23 @@ class Master:
         """Start cycle ``cycle``: send SYNC (``sync_source = "loop"``).  Raises ``can.CanError`` on a
         send failure."""
         self.clock.begin(cycle)
-        self.network.sync.transmit()
+        for net in self.networks:                 # each channel has its own SYNC
+            net.sync.transmit()
 
     def start_sync(self) -> None:
         """``sync_source = "periodic"``: start the interface's cyclic SYNC (its first frame is cycle 0).
         Raises ``can.CanError`` when the interface refuses."""
         if self.periodic_sync and not self._sync_running:
-            self.network.sync.start(self.profile.bus.period_s)
             self._sync_running = True
+            for net in self.networks:
+                net.sync.start(self.profile.bus.period_s)
 
     def stop_sync(self) -> None:
         """Stop the cyclic SYNC (no-op without one)."""
         if self._sync_running:
             self._sync_running = False
-            self.network.sync.stop()
+            for net in self.networks:
+                net.sync.stop()
 
     def wait_sync(self, cycle: int, timeout_s: float) -> int | None:
         """Wait for SYNC ``cycle`` of the cyclic task; the latest SYNC's cycle (above ``cycle``: whole
@@ -388,10 +323,12 @@ class Master:
         where it has one: ``LoggingBus``) sends it until :meth:`close`: a Python pause cannot stop it."""
         if not self.sync_time:
             return
-        if self._heartbeat_task is not None:
-            self._heartbeat_task.stop()
-            self._heartbeat_task = None
-        self.network.send_message(0x700 + self.profile.bus.master_node_id, bytes([cia402.NMT_OPERATIONAL]))
+        for task in [self._heartbeat_task, *self._more_heartbeats]:
+            if task is not None:
+                task.stop()
+        self._heartbeat_task, self._more_heartbeats = None, []
+        for net in [self.network, *self.networks[1:]]:      # on every channel
+            net.send_message(0x700 + self.profile.bus.master_node_id, bytes([cia402.NMT_OPERATIONAL]))
 
     def wait_feedback(self, timeout_s: float) -> bool:
         """Wait until every drive's TPDOs of this cycle arrived; ``False`` on timeout."""
@@ -407,12 +344,17 @@ class Master:
     def command(self, controlwords, torque_permille) -> None:
         """RPDO1 of every drive: controlword and target torque, in one write where the bus can
         (``LoggingBus.send_many``; canopen's send_message, for all five at once).  Raises ``can.CanError``."""
-        pack, net = cia402.RPDO1.pack, self.network
-        with net.send_lock:
-            net.bus.send_many([can.Message(arbitration_id=0x200 + node.id, data=pack(int(cw), int(tq)),
-                                           is_extended_id=False) for node, cw, tq in zip(self.nodes, controlwords,
-                                                                                         torque_permille)])
-        net.check()
+        pack = cia402.RPDO1.pack
+        frames = [can.Message(arbitration_id=0x200 + node.id, data=pack(int(cw), int(tq)), is_extended_id=False)
+                  for node, cw, tq in zip(self.nodes, controlwords, torque_permille)]
+        if len(self.networks) == 1:
+            per_bus = [frames]
+        else:
+            per_bus = [[f for f, node in zip(frames, self.nodes) if node.network is net] for net in self.networks]
+        for net, out in zip(self.networks, per_bus):
+            with net.send_lock:
+                net.bus.send_many(out)
+            net.check()
 
     # -- shutdown ------------------------------------------------------------------------------
     def close(self) -> list[str]:
@@ -423,20 +365,23 @@ class Master:
             return problems
         try:
             self.command([cia402.CW_DISABLE_VOLTAGE] * self.n, [0] * self.n)
-            self.network.nmt.state = "PRE-OPERATIONAL"
+            for net in self.networks:
+                net.nmt.state = "PRE-OPERATIONAL"
             for name, node in self._nodes_with_names():      # the end of a session is not a lost master
                 node.sdo[cia402.CONSUMER_HEARTBEAT][1].raw = 0
         except Exception as e:
             problems.append(f"could not disable the drives on close: {e!r}")
         try:
             self.stop_sync()
-            if self._heartbeat_task is not None:
-                self._heartbeat_task.stop()
+            for task in [self._heartbeat_task, *self._more_heartbeats]:
+                if task is not None:
+                    task.stop()
         except Exception as e:
             problems.append(f"could not stop the master heartbeat: {e!r}")
-        try:
-            self.network.disconnect()
-        except Exception as e:
-            problems.append(f"disconnect failed: {e!r}")
-        self.network = None
+        for net in self.networks:
+            try:
+                net.disconnect()
+            except Exception as e:
+                problems.append(f"disconnect failed: {e!r}")
+        self.network, self.networks = None, []
         return problems

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import can
 
+from coexos_id.control.cia402 import SYNC_COB_ID
+
 
 BATCH_S = 0.01
 
@@ -62,7 +64,9 @@ class BusLog(can.Listener):
                 if msg is None:
                     return
                 try:
-                    msg.channel = None       # one bus: BLF channel 1 (a virtual bus's name is no channel number)
+                    # BLF channel 1, or 2 for the second bus of a two-bus layout (ChannelTag, LoggingBus's
+                    # log_channel); an interface's own channel name is no channel number
+                    msg.channel = msg.channel if type(msg.channel) is int else None
                     self._writer.on_message_received(msg)
                     self.count += 1
                 except Exception as e:
@@ -77,18 +81,41 @@ class BusLog(can.Listener):
         self._writer.stop()
 
 
+class ChannelTag(can.Listener):
+    """The bus log's listener on one bus: each received frame tagged with the bus's channel in the
+    log (``None``: BLF channel 1, the only one of a single bus; ``1``: channel 2) before it is queued."""
+
+    def __init__(self, log: BusLog, channel: int | None):
+        self.log, self.channel = log, channel
+
+    def on_message_received(self, msg: can.Message) -> None:
+        msg.channel = self.channel
+        self.log.on_message_received(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        pass
+
+
 class LoggingBus(can.BusABC):
     """A python-can bus that hands every frame it sends to a callback (the bus log), stamped with
-    the send time.  Send errors propagate to the caller (they are faults, never swallowed)."""
+    the send time.  Send errors propagate to the caller (they are faults, never swallowed).
 
-    def __init__(self, inner: can.BusABC, on_sent=None):
+    ``on_sync``: called just before each SYNC frame goes out through :meth:`send` (the master's
+    cycle, ``cycle.py``, when python-can's sender thread sends SYNC: before the drives can answer)."""
+
+    def __init__(self, inner: can.BusABC, on_sent=None, log_channel: int | None = None):
+        """``log_channel``: the frames' channel in the log (``None``: BLF channel 1; 1: channel 2)."""
         self.inner = inner
         self.on_sent = on_sent
+        self.on_sync = None
+        self.log_channel = log_channel
         self._lock = threading.Lock()            # the heartbeat thread and the loop share the inner bus
         self.channel_info = f"logged {getattr(inner, 'channel_info', inner)}"
         super().__init__(channel=getattr(inner, "channel", None))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.on_sync is not None and msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id:
+            self.on_sync()
         with self._lock:
             self.inner.send(msg, timeout)
         self._log(msg)
@@ -107,17 +134,22 @@ class LoggingBus(can.BusABC):
 
     def _log(self, msg: can.Message) -> None:
         if self.on_sent is not None:
-            self.on_sent(can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id,
+            self.on_sent(can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id, channel=self.log_channel,
                                      is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
                                      is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytearray(msg.data),
                                      is_fd=msg.is_fd, is_rx=False, bitrate_switch=msg.bitrate_switch,
                                      error_state_indicator=msg.error_state_indicator))
 
+    @property
+    def native_periodic(self) -> bool:
+        """Whether the inner bus has a cyclic sender of its own (socketcan: the broadcast manager)."""
+        return type(self.inner)._send_periodic_internal is not can.BusABC._send_periodic_internal
+
     def _send_periodic_internal(self, msgs, period, duration=None, autostart=True, modifier_callback=None):
         """The inner bus's own cyclic sender where it has one (socketcan: the kernel's broadcast
         manager, which no Python pause can stop; its frames reach the log as received frames, the
         kernel loops them back); else python-can's thread-based sender through :meth:`send`, logged."""
-        if type(self.inner)._send_periodic_internal is not can.BusABC._send_periodic_internal:
+        if self.native_periodic:
             return self.inner.send_periodic(msgs, period, duration, store_task=False, autostart=autostart,
                                             modifier_callback=modifier_callback)
         return super()._send_periodic_internal(msgs, period, duration, autostart, modifier_callback)

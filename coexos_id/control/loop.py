@@ -33,6 +33,7 @@ import numpy as np
 
 from coexos_id.control import cia402
 from coexos_id.control.bus import Master
+from coexos_id.control.loopstate import Cycle, LoopState
 from coexos_id.control.modes import ControlLaw, start_pose_problem
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.runlog import LogWriter, Phase, RunResult, column_index, log_row
@@ -105,8 +106,11 @@ class ControlLoop:
         try:
             return self._run()
         finally:
-            if was_enabled:
-                gc.enable()
+            try:
+                self.master.stop_sync()          # sync_source = "periodic": no SYNC after the last cycle
+            finally:
+                if was_enabled:
+                    gc.enable()
 
     def _run(self) -> RunResult:
         """The cycles: sense, the phase's rule (a phase entered in a cycle runs in that cycle too),
@@ -159,16 +163,45 @@ class ControlLoop:
             tick = st.t0 + st.k * T
         return tick, time.perf_counter() - tick
 
-    def _sense(self, st: "LoopState") -> "Cycle":
-        """SYNC, the feedback, the faults of the receive side and the feedback checks."""
-        safety, master, k = self.safety, self.master, st.k
+    def _send_sync(self, st: "LoopState") -> tuple[float, float, bool]:
+        """``sync_source = "loop"``: this cycle's SYNC at its tick; ``(tick, lateness, sent)``."""
         tick, late = self._wait_for_tick(st)
         try:
-            master.sync(k)
-            synced = True
+            self.master.sync(st.k)
+            return tick, late, True
         except can.CanError as e:
-            safety.trip(Fault.SEND_ERROR, k, f"SYNC not sent: {e}")
-            synced = False                           # no SYNC, no TPDOs: nothing to wait for
+            self.safety.trip(Fault.SEND_ERROR, st.k, f"SYNC not sent: {e}")
+            return tick, late, False                 # no SYNC, no TPDOs: nothing to wait for
+
+    def _wait_for_sync(self, st: "LoopState") -> tuple[float, float, bool]:
+        """``sync_source = "periodic"``: wait for this cycle's SYNC from the interface's cyclic task
+        (``cycle.py``); a later one means whole cycles were lost: the loop takes up the bus's cycle
+        (``skipped_ticks``), as it restarts its grid in the loop-driven mode.  ``(tick, lateness, seen)``
+        with the tick at the SYNC's arrival."""
+        master, k = self.master, st.k
+        if k == 0:
+            try:
+                master.start_sync()
+            except can.CanError as e:
+                self.safety.trip(Fault.SEND_ERROR, k, f"cyclic SYNC not started: {e}")
+        seen = master.wait_sync(k, 2 * self.T + self.wait if self.cfg.realtime else self.cfg.lockstep_wait_s)
+        if seen is None:
+            self.safety.trip(Fault.SEND_ERROR, k, f"no SYNC from the interface's cyclic task for cycle {k} "
+                             f"(sync_source = \"periodic\"): the task stopped, or the interface does not show "
+                             f"the master its own cyclic frames")
+            now = time.perf_counter()
+            return now, 0.0, False
+        if seen > k:
+            self.skipped_ticks += seen - k
+            st.k = seen
+        tick = master.clock.seen_at
+        return tick, time.perf_counter() - tick, True
+
+    def _sense(self, st: "LoopState") -> "Cycle":
+        """SYNC, the feedback, the faults of the receive side and the feedback checks."""
+        safety, master = self.safety, self.master
+        tick, late, synced = self._wait_for_sync(st) if master.periodic_sync else self._send_sync(st)
+        k = st.k
         wait = (tick + self.wait - time.perf_counter()) if self.cfg.realtime else self.cfg.lockstep_wait_s
         fresh = master.wait_feedback(wait if synced else 0.0)
         t_fb = time.perf_counter()
@@ -311,9 +344,10 @@ class ControlLoop:
         except can.CanError as e:
             safety.trip(Fault.SEND_ERROR, k, f"RPDO not sent: {e}")
         c.t_end = time.perf_counter()
-        # deadlines matter once the brakes are off (the rest phase's first model solve is slow)
-        safety.check_timing(k, self.cfg.realtime and st.phase in (Phase.ENABLE, Phase.RUN)
-                            and c.t_end > c.tick + self.T)
+        # deadlines matter once the brakes are off (the rest phase's first model solve is slow); with
+        # the cyclic SYNC a miss is the next SYNC seen before the RPDOs left, on the bus's own clock
+        late = self.master.sync_passed(k) if self.master.periodic_sync else c.t_end > c.tick + self.T
+        safety.check_timing(k, self.cfg.realtime and st.phase in (Phase.ENABLE, Phase.RUN) and late)
 
     def _after(self, st: "LoopState", c: "Cycle") -> None:
         """Model work of the cycle once its RPDOs are out (off the path from feedback to command):
@@ -338,49 +372,3 @@ class ControlLoop:
 
 
 _ZEROS5 = np.zeros(5)
-
-
-@dataclasses.dataclass
-class LoopState:
-    """What one session's loop carries from cycle to cycle."""
-    n_run: int                           # cycles of the RUN phase
-    max_cycles: int                      # a fault held this long ends the session even without stop_on_fault
-    t0: float                            # start of the real-time grid (moves on when whole periods are lost)
-    rest_tau: np.ndarray                 # (rest_cycles, 5) torque sensors of the rest check (ring buffer)
-    rest_w: np.ndarray                   # (rest_cycles, 5) velocities of the rest check
-    cw: np.ndarray                       # (5,) controlwords of the cycle
-    k: int = 0
-    phase: Phase = Phase.REST
-    phase_k: int = 0                     # cycle the REST or ENABLE phase began
-    rest_k: int = 0                      # rest-check samples taken
-    enabled_cycle: int | None = None
-    task0: int = 0                       # cycle the task began (RUN)
-    fault_k: int | None = None
-    stop_k: int | None = None
-    reset_edge: bool = False             # send the fault-reset edge in this REST cycle
-    grace_k: int = -10**9                # cycle of the last reset: status checks wait grace_cycles after it
-    rest_terms: object = None            # the rest phase's latest model warm-up (compensation.Terms)
-    qs_k: np.ndarray = dataclasses.field(default_factory=lambda: np.full(5, -1))   # cycle QUICK STOP ACTIVE was first seen
-
-
-@dataclasses.dataclass
-class Cycle:
-    """One cycle's feedback (SI) and what the phase's rule made of it."""
-    tick: float
-    late: float
-    fresh: bool
-    t_fb: float                          # feedback complete (compute time counts from here)
-    now: float                           # the watchdogs' clock
-    statusword: np.ndarray
-    q: np.ndarray
-    w: np.ndarray
-    tau_s: np.ndarray                    # torque sensors [N*m]
-    d_m: np.ndarray | None               # draw-wire lengths [m], if fresh
-    states: list
-    gain: float = 0.0
-    tau: np.ndarray = dataclasses.field(default_factory=lambda: _ZEROS5)
-    ref: np.ndarray = dataclasses.field(default_factory=lambda: np.full(5, np.nan))
-    out: np.ndarray | None = None
-    t_end: float = 0.0
-    warm: bool = False                   # the rest phase's model warm-up is due after the RPDOs
-    law_called: bool = False             # the law ran: its model refresh (if due) after the RPDOs

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from coexos_id.control import schedule
+from coexos_id.control import bus_layout, schedule
 from coexos_id.control import units
 from coexos_id.control.schedule import frame_bits, schedule_us  # noqa: F401 (re-exported)
 from coexos_id.control.task_limits import TASK_DEFAULTS, TASK_SCHEMA, TaskProfile
@@ -97,6 +97,9 @@ class BusProfile:
     compute_budget_us: float
     stuffing_allowance: float
     boot_timeout_s: float
+    sync_source: str = "loop"                 # "loop": the loop sends SYNC; "periodic": the interface's task (cycle.py)
+    layout: str = "single"                    # "single", or "two" channels, each with its own SYNC (bus_layout.py)
+    second_bus_joints: tuple[str, ...] = ()   # layout "two": the joints on the second channel
 
     @property
     def period_s(self) -> float:
@@ -186,7 +189,9 @@ _BUS = {"bitrate": (int, 10_000, 1_000_000), "sync_hz": (_NUM, 10.0, 1000.0),
         "drive_heartbeat_ms": (int, 1, 1000), "heartbeat_timeout_ms": (int, 2, 5000),
         "drive_consumer_timeout_ms": (int, 2, 5000), "feedback_wait_fraction": (_NUM, 0.05, 0.95),
         "compute_budget_us": (_NUM, 0.0, 10_000.0), "stuffing_allowance": (_NUM, 0.0, 0.25),
-        "boot_timeout_s": (_NUM, 0.1, 60.0)}
+        "boot_timeout_s": (_NUM, 0.1, 60.0), "sync_source": (str, None, None), "layout": (str, None, None),
+        "second_bus_joints": (tuple, None, None)}
+_BUS_OPTIONAL = {"sync_source": "loop", "layout": "single", "second_bus_joints": ()}
 _SAFETY = {"stale_feedback_cycles": (int, 1, 100), "soft_start_s": (_NUM, 0.0, 30.0),
            "rest_check_s": (_NUM, 0.0, 10.0), "rest_velocity_rad_s": (_NUM, 1e-4, 1.0),
            "rest_tolerance_nm": (_NUM, 0.0, 50.0), "rest_tolerance_fraction": (_NUM, 0.0, 1.0),
@@ -239,6 +244,12 @@ def _read_table(problems: list[str], doc: dict, table: str, schema: dict, option
             problems.append(f"[{table}] missing key {key!r}")
             continue
         value = raw[key]
+        if typ is tuple:                          # a list of names
+            if not (isinstance(value, list) and all(isinstance(v, str) for v in value)):
+                problems.append(f"[{table}] {key} = {value!r} must be a list of names, e.g. [\"R4\", \"R5\"]")
+                continue
+            out[key] = tuple(value)
+            continue
         if typ is list:
             if not (isinstance(value, list) and len(value) == 5 and all(isinstance(v, _NUM) and not isinstance(v, bool)
                                                                        for v in value)):
@@ -284,7 +295,7 @@ def load_profile(path: str | Path = DEFAULT_PROFILE, *, real_bus: bool = True) -
     for key in sorted(set(doc) - known_tables):
         problems.append(f"unknown table [{key}] (known: {', '.join(sorted(known_tables))})")
     dev = _read_table(problems, doc, "device", {"name": (str, None, None), "drive_eds": (str, None, None)})
-    bus = _read_table(problems, doc, "bus", _BUS)
+    bus = _read_table(problems, doc, "bus", _BUS, _BUS_OPTIONAL)
     safety = _read_table(problems, doc, "safety", _SAFETY)
     joints_doc = doc.get("joints", {})
     if isinstance(joints_doc, dict):
@@ -324,7 +335,7 @@ def load_profile(path: str | Path = DEFAULT_PROFILE, *, real_bus: bool = True) -
     if len(joints) == 5:
         _check_joints(problems, joints, float(safety.get("virtual_wall_rad", 0.0)))
     if bus and safety:
-        _check_bus(problems, bus, joints, draw, est)
+        bus_layout.check_bus(problems, bus, joints, draw, est)
     if problems:
         raise ProfileError(f"{path}: " + "; ".join(problems))
     profile = DeviceProfile(path=path, name=dev["name"], drive_eds=drive_eds, bus=BusProfile(**bus),
@@ -364,23 +375,6 @@ def _check_joints(problems: list[str], joints: list[JointProfile], wall: float) 
         units.check_units(problems, t, j)
         if ids.count(j.node_id) > 1:
             problems.append(f"[{t}] node_id = {j.node_id} is used by another joint")
-
-
-def _check_bus(problems, bus, joints, draw, est) -> None:
-    ids = [j.node_id for j in joints] + ([draw.node_id] if draw else [])
-    if bus.get("master_node_id") in ids:
-        problems.append(f"[bus] master_node_id = {bus['master_node_id']} collides with a drive's node id")
-    if draw and draw.node_id in [j.node_id for j in joints]:
-        problems.append(f"[draw_wire] node_id = {draw.node_id} collides with a drive's node id")
-    if "heartbeat_timeout_ms" in bus and "drive_heartbeat_ms" in bus and bus["heartbeat_timeout_ms"] <= 2 * bus["drive_heartbeat_ms"]:
-        problems.append(f"[bus] heartbeat_timeout_ms = {bus['heartbeat_timeout_ms']} must exceed twice "
-                        f"drive_heartbeat_ms = {bus['drive_heartbeat_ms']} (one lost heartbeat is not a fault)")
-    if ("drive_consumer_timeout_ms" in bus and "master_heartbeat_ms" in bus
-            and bus["drive_consumer_timeout_ms"] <= 2 * bus["master_heartbeat_ms"]):
-        problems.append(f"[bus] drive_consumer_timeout_ms = {bus['drive_consumer_timeout_ms']} must exceed twice "
-                        f"master_heartbeat_ms = {bus['master_heartbeat_ms']}")
-    if est and (est.cob_id & 0x780) in (0x000, 0x080, 0x580, 0x600, 0x700) :
-        problems.append(f"[estop] cob_id = 0x{est.cob_id:X} is reserved (NMT, SYNC/EMCY, SDO or heartbeat)")
 
 
 def check_schedule(profile: DeviceProfile) -> dict[str, float]:

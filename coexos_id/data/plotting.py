@@ -64,7 +64,9 @@ def plot_trial(columns: dict[str, np.ndarray], meta: dict, out: str | os.PathLik
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8, ncol=5)
     head = title or meta.get("trial", "")
-    cond = (f"Experiment {meta.get('experiment', '?')}, plane {meta.get('plane_deg', '?')} deg, "
+    exp = meta.get("experiment", "?")
+    what = "designed session trial" if exp == "designed" else f"Experiment {exp}"
+    cond = (f"{what}, plane {meta.get('plane_deg', '?')} deg, "
             f"elbow {meta.get('elbow_deg', '?')} deg, locked {meta.get('locked', '?')}, "
             f"strapped {meta.get('strapped', '?')}")
     fig.suptitle(f"{head}\n{cond}" if head else cond, fontsize=10)

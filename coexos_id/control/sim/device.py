@@ -1,11 +1,15 @@
 """The simulated device: the emulated drives, the draw-wire module and the e-stop node on one
-python-can bus, in front of a plant (``plant.Plant``: the native engine; ``plant.LightPlant``: a timing load).
+python-can bus -- or, for a profile with ``[bus] layout = "two"``, each drive on its channel's bus
+(``bus_layout``; the draw-wire module and the e-stop node on the first) -- in front of a plant
+(``plant.Plant``: the native engine; ``plant.LightPlant``: a timing load).
 
 Timing
     The plant advances on SYNC: each SYNC latches the RPDOs received before it, samples the
     state into the TPDOs, then steps ``period / 1 ms`` times with the latched torques (CiA 301
     synchronous semantics: an RPDO of cycle k acts from SYNC k+1).  With no SYNC the plant is
-    frozen; the drives' master-heartbeat watchdog runs on its own thread.
+    frozen; the drives' master-heartbeat watchdog runs on its own thread.  On two buses the device
+    steps once per pair of SYNCs: when the SYNC of the cycle has arrived on both (each drive latches,
+    samples and answers on its own bus; the plant advances once), whichever comes first.
 
 Faults
     ``faults.FaultSpec``: the bus faults (loss, delay) by ``faults.FaultyBus`` in front of the
@@ -23,7 +27,7 @@ import can
 import canopen
 import numpy as np
 
-from coexos_id.control import cia402
+from coexos_id.control import bus_layout, cia402
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.control.sim.drives import (
     EMCY_OVERCURRENT,
@@ -42,9 +46,10 @@ log = logging.getLogger(__name__)
 class SimDevice:
     """The whole simulated device on one python-can bus (see the module docstring)."""
 
-    def __init__(self, profile: DeviceProfile, bus: can.BusABC, plant, *, faults=(), seed: int = 0,
+    def __init__(self, profile: DeviceProfile, bus, plant, *, faults=(), seed: int = 0,
                  motor_rated_torque_nm=None, estop_period_s: float = 0.01, sync_time: bool = False):
-        """``plant``: a ``plant.Plant`` or ``plant.LightPlant``.  ``sync_time``: heartbeats, the
+        """``bus``: a python-can bus, or one per channel of the profile's layout (a list).
+        ``plant``: a ``plant.Plant`` or ``plant.LightPlant``.  ``sync_time``: heartbeats, the
         master-heartbeat watchdog and the e-stop node run on SYNC time
         (lock-step simulation: deterministic whatever the CPU load); else on the wall clock."""
         self.profile = profile
@@ -58,21 +63,32 @@ class SimDevice:
         self.plant = plant
         self.faults = [f for f in faults if f.kind not in MASTER_SIDE]
         self.clock = SyncClock(self.period)
-        self.bus = FaultyBus(bus, [f for f in self.faults if f.kind in ("frame_loss", "delay")], self.clock, seed=seed,
-                             count_sync=True)
-        self.network = canopen.Network(self.bus)
-        self.network.NOTIFIER_CYCLE = 0.05
+        buses = tuple(bus) if isinstance(bus, (list, tuple)) else (bus,)
+        if len(buses) != bus_layout.n_buses(profile):
+            raise ValueError(f"{profile.path}: [bus] layout = {profile.bus.layout!r}: {bus_layout.n_buses(profile)} "
+                             f"bus(es) needed, {len(buses)} given")
+        bus_faults = [f for f in self.faults if f.kind in ("frame_loss", "delay")]
+        self.buses = [FaultyBus(b, bus_faults, self.clock, seed=seed + k, count_sync=k == 0) for k, b in enumerate(buses)]
+        self.bus = self.buses[0]
+        self.networks = [canopen.Network(b) for b in self.buses]
+        for net in self.networks:
+            net.NOTIFIER_CYCLE = 0.05
+        self.network = self.networks[0]
+        self.drive_bus = bus_layout.joint_buses(profile)         # each drive's bus
         rated = motor_rated_torque_nm or [None] * 5
-        self.drives = [SimDrive(j, i, self.network, str(profile.drive_eds), motor_rated_torque_nm=rated[i],
-                                sync_time=sync_time) for i, j in enumerate(profile.joints)]
+        self.drives = [SimDrive(j, i, self.networks[self.drive_bus[i]], str(profile.drive_eds),
+                                motor_rated_torque_nm=rated[i], sync_time=sync_time) for i, j in enumerate(profile.joints)]
         self.draw = SimDrawWire(profile, self.network, sync_time) if profile.draw_wire is not None else None
-        self.network.subscribe(cia402.NMT_COB_ID, self._guard(self._on_nmt))
-        self.network.subscribe(cia402.SYNC_COB_ID, self._guard(self._on_sync))
         own = {d.node.id for d in self.drives} | ({self.draw.node.id} if self.draw is not None else set())
-        for producer in sorted(set(range(1, 128)) - own):     # any node a drive's 0x1016 may name
-            self.network.subscribe(0x700 + producer, self._guard(self._on_heartbeat))
+        for b, net in enumerate(self.networks):
+            net.subscribe(cia402.NMT_COB_ID, self._guard(self._nmt_cb(b)))
+            net.subscribe(cia402.SYNC_COB_ID, self._guard(self._sync_cb(b)))
+            for producer in sorted(set(range(1, 128)) - own):     # any node a drive's 0x1016 may name
+                net.subscribe(0x700 + producer, self._guard(self._heartbeat_cb(b)))
         self.sync_count = 0
-        self._seen: dict[int, tuple[float, float]] = {}         # producer id -> (wall clock, SYNC time)
+        self._syncs = [0] * len(self.buses)                      # SYNCs seen per bus
+        self._step_lock = threading.Lock()
+        self._seen: dict[tuple[int, int], tuple[float, float]] = {}  # (bus, producer) -> (wall clock, SYNC time)
         self._fired: set[int] = set()
         self.injected: list[tuple[str, str | None, int]] = []    # (kind, joint, SYNC count when injected)
         self._estop_task = None
@@ -97,7 +113,8 @@ class SimDevice:
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
-        self.network.connect()
+        for net in self.networks:
+            net.connect()
         for node in self._nodes():
             self._boot(node, power_on=True)
         if self.profile.estop is not None and not self.sync_time:
@@ -115,10 +132,11 @@ class SimDevice:
             d.node.nmt.stop_heartbeat()
         if self.draw is not None:
             self.draw.node.nmt.stop_heartbeat()
-        try:
-            self.network.disconnect()
-        except Exception as e:
-            self.errors.append(f"disconnect: {e!r}")
+        for net in self.networks:
+            try:
+                net.disconnect()
+            except Exception as e:
+                self.errors.append(f"disconnect: {e!r}")
         self._watch.join(timeout=1.0)
 
     # -- callbacks -----------------------------------------------------------------------------
@@ -129,17 +147,37 @@ class SimDevice:
         """INITIALISATION -> PRE-OPERATIONAL with the boot-up frame (CiA 301: 0x700 + id, data 0x00).
         At power-on it bypasses the injected bus faults: the device booted before their schedule."""
         msg = can.Message(arbitration_id=0x700 + node.id, data=[0], is_extended_id=False)
-        (self.bus.inner if power_on else self.bus).send(msg)
+        bus = node.network.bus
+        (bus.inner if power_on else bus).send(msg)
         node.nmt.send_command(0x80)
 
-    def _on_nmt(self, can_id, data, timestamp):
-        """NMT: start adopts the PDO configuration; stop disables the drives; the resets restore the
-        defaults (node: everything; communication: 0x1000-0x1FFF) and boot again."""
+    def _nmt_cb(self, b: int):
+        def on_nmt(can_id, data, timestamp):
+            self._on_nmt(b, data)
+        return on_nmt
+
+    def _sync_cb(self, b: int):
+        def on_sync(can_id, data, timestamp):
+            with self._step_lock:                 # the cycle's SYNC on every bus: one step
+                self._syncs[b] += 1
+                if min(self._syncs) > self.sync_count:
+                    self._on_sync()
+        return on_sync
+
+    def _heartbeat_cb(self, b: int):
+        def on_heartbeat(can_id, data, timestamp):
+            self._on_heartbeat(b, can_id)
+        return on_heartbeat
+
+    def _on_nmt(self, b: int, data):
+        """NMT on bus ``b`` (for its nodes): start adopts the PDO configuration; stop disables the
+        drives; the resets restore the defaults (node: everything; communication: 0x1000-0x1FFF) and
+        boot again."""
         cmd, node_id = data[0], data[1]
         if cmd == 0x01:
             self._adopt_cycle_period()
-        for d in self.drives:
-            if node_id not in (0, d.node.id):
+        for i, d in enumerate(self.drives):
+            if node_id not in (0, d.node.id) or self.drive_bus[i] != b:
                 continue
             if cmd == 0x01:
                 d.on_operational()
@@ -149,7 +187,7 @@ class SimDevice:
                 d.reset_application() if cmd == 0x81 else d.reset_communication()
                 d.node.nmt.stop_heartbeat()
                 self._boot(d.node)                # the heartbeat restarts with 0x1017's default
-        if self.draw is not None and node_id in (0, self.draw.node.id):
+        if self.draw is not None and node_id in (0, self.draw.node.id) and b == 0:
             if cmd == 0x01:
                 self.draw.on_operational()
             elif cmd in (0x81, 0x82):
@@ -171,18 +209,18 @@ class SimDevice:
         self.period, self.n_sub = us * 1e-6, n
         self.clock.period_s = self.period
 
-    def _on_heartbeat(self, can_id, data, timestamp):
+    def _on_heartbeat(self, b: int, can_id: int):
         producer = can_id - 0x700
-        self._seen[producer] = (time.perf_counter(), self.clock.t_s)
-        for d in self.drives:
-            if d.producer_id == producer:
+        self._seen[(b, producer)] = (time.perf_counter(), self.clock.t_s)
+        for i, d in enumerate(self.drives):
+            if d.producer_id == producer and self.drive_bus[i] == b:
                 d.hb_lost = False
 
     def _check_master(self, now: float, which: int, scale: float = 1.0) -> None:
         """Consumer heartbeat of every drive: the producer its 0x1016:1 names (monitored from its first
         heartbeat on), silent beyond the timeout -> EMCY 0x8130 and the 0x6007 reaction, in any state."""
-        for d in self.drives:
-            seen = self._seen.get(d.producer_id)
+        for i, d in enumerate(self.drives):
+            seen = self._seen.get((self.drive_bus[i], d.producer_id))
             if d.consumer_timeout_ms and seen is not None and now - seen[which] > scale * d.consumer_timeout_ms * 1e-3:
                 d.lost_master()
 
@@ -232,7 +270,7 @@ class SimDevice:
             if nmt.period_ms and not nmt.silent:
                 every = max(1, int(round(nmt.period_ms * 1e-3 / self.period)))
                 if self.sync_count % every == 0:
-                    self.network.send_message(0x700 + node.id, bytes([nmt._state]))
+                    node.network.send_message(0x700 + node.id, bytes([nmt._state]))
         if self.profile.estop is not None:
             every = max(1, int(round(self.estop_period_s / self.period)))
             if self.sync_count % every == 0:
@@ -242,7 +280,7 @@ class SimDevice:
     def _drive(self, joint: str) -> SimDrive:
         return self.drives[names.ACTIVE_JOINTS.index(joint)]
 
-    def _on_sync(self, can_id, data, timestamp):
+    def _on_sync(self):
         self.sync_count += 1
         t = self.clock.t_s                        # bus time (SYNCs on the wire), the faults' schedule
         self._inject(t)
@@ -259,12 +297,14 @@ class SimDevice:
             self.task_started_at = t
         q, w, tau_s = plant.q, plant.w, plant.sensor_reading()
         sample_all(self.drives, q, w, tau_s)
-        frames = [f for d in self.drives for f in d.tpdo_frames(self.sync_count)]
+        frames = [[] for _ in self.buses]
+        for i, d in enumerate(self.drives):
+            frames[self.drive_bus[i]] += d.tpdo_frames(self.sync_count)
         if self.draw is not None:
-            frames += self.draw.tpdo_frames(plant.d_m)
-        with self.network.send_lock:              # the TPDOs in one go, then the GIL to the bus's reader
-            self.bus.send_many([can.Message(arbitration_id=cid, data=data, is_extended_id=False)
-                                for cid, data in frames])
+            frames[0] += self.draw.tpdo_frames(plant.d_m)
+        for net, bus, out in zip(self.networks, self.buses, frames):
+            with net.send_lock:                   # the TPDOs in one go, then the GIL to the bus's reader
+                bus.send_many([can.Message(arbitration_id=cid, data=data, is_extended_id=False) for cid, data in out])
         time.sleep(0)                             # (real time: the socketcand hub's thread sends them now)
         torque = np.array([d.torque_nm() for d in self.drives])
         plant.set_brakes([d.braked() for d in self.drives])
