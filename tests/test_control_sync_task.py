@@ -2,7 +2,7 @@
 
 Deterministic throughout: the SYNC frames are attributed to the object that sent them and counted
 on the simulated device, the loop's cycles on the bus's SYNCs -- never a wall-clock bound.  The
-stand-in for the SocketCAN broadcast manager (:class:`_KernelBus`) sends SYNC k+1 as soon as the
+stand-in for the SocketCAN broadcast manager (:class:`KernelBus`) sends SYNC k+1 as soon as the
 RPDOs of cycle k are out (an ideally timed kernel on a machine with time to spare), so a lock-step
 session on it is as reproducible as one with the loop's own SYNC.
 """
@@ -37,11 +37,11 @@ def periodic(profile):
     return dataclasses.replace(profile, bus=dataclasses.replace(profile.bus, sync_source="periodic"))
 
 
-class _KernelSyncTask:
+class KernelSyncTask:
     """The broadcast manager's SYNC: its own thread, sends SYNC k+1 once every drive's RPDO of cycle
     k left the master (and loops each SYNC back to the master's socket, as the kernel does)."""
 
-    def __init__(self, bus: "_KernelBus", msg: can.Message):
+    def __init__(self, bus: "KernelBus", msg: can.Message):
         self.bus, self.msg, self.sent = bus, msg, 0
         self._stop = threading.Event()
         bus.task = self
@@ -64,12 +64,13 @@ class _KernelSyncTask:
         self.thread.join(timeout=5)
 
 
-class _KernelBus(QuickVirtualBus):
+class KernelBus(QuickVirtualBus):
     """A virtual bus with a cyclic sender of its own, as socketcan has; records every SYNC that goes
     through ``send`` (i.e. was sent by Python code of the session, not by the task)."""
 
-    def __init__(self, *a, **kw):
+    def __init__(self, *a, rpdos_per_cycle: int = 5, **kw):
         super().__init__(*a, **kw)
+        self.rpdos_per_cycle = rpdos_per_cycle   # the drives on this bus
         self.release = threading.Semaphore(0)
         self.task = None
         self.rpdos = 0
@@ -81,12 +82,12 @@ class _KernelBus(QuickVirtualBus):
         super().send(msg, timeout)
         if msg.arbitration_id in RPDO_IDS and self.task is not None:
             self.rpdos += 1
-            if self.rpdos % 5 == 0:             # all five drives' RPDOs of the cycle: the next SYNC
+            if self.rpdos % self.rpdos_per_cycle == 0:   # every drive's RPDO of the cycle: the next SYNC
                 self.release.release()
 
     def _send_periodic_internal(self, msgs, period, duration=None, autostart=True, modifier_callback=None):
         if msgs[0].arbitration_id == cia402.SYNC_COB_ID:
-            return _KernelSyncTask(self, msgs[0])
+            return KernelSyncTask(self, msgs[0])
         return super()._send_periodic_internal(msgs, period, duration, autostart, modifier_callback)
 
 
@@ -94,7 +95,7 @@ def _session(tmp_path, profile, name, monkeypatch=None):
     buses = []
     if monkeypatch is not None:
         def make(channel, **kw):
-            buses.append(_KernelBus(channel, **kw))
+            buses.append(KernelBus(channel, **kw))
             return buses[-1]
         monkeypatch.setattr(vbus, "QuickVirtualBus", make)
     cfg = SessionConfig(params_path=None, mode="transparent", profile_path=profile, sim=True, realtime=False,
@@ -112,7 +113,7 @@ def test_periodic_sync_comes_from_the_task_and_nothing_else(tmp_path, fast, monk
     res, buses = _session(tmp_path, periodic(fast), "periodic", monkeypatch)
     master_bus = buses[1]                        # _open_bus: the device's bus first, then the master's
     task, dev, r = master_bus.task, res.device, res.run
-    assert res.master.periodic_sync and isinstance(task, _KernelSyncTask)
+    assert res.master.periodic_sync and isinstance(task, KernelSyncTask)
     assert r.enabled_cycle is not None and res.summary["safety_events"] == [] and r.run_cycles > 0
     assert loop_sent == [] and master_bus.syncs_via_send == [] and buses[0].syncs_via_send == []
     # every SYNC the device stepped on is the task's; one per loop cycle, counted on the bus's SYNCs
@@ -142,11 +143,11 @@ def test_loop_keeps_sync_in_lockstep_without_a_kernel_task(fast):
     lock.connect()
     real = Master(periodic(fast), QuickVirtualBus("st-b"), sync_time=False)
     real.connect()
-    native = Master(periodic(fast), _KernelBus("st-c"), sync_time=True)
+    native = Master(periodic(fast), KernelBus("st-c"), sync_time=True)
     native.connect()
     try:
         assert not lock.periodic_sync and lock.network.bus.on_sync is None
-        assert real.periodic_sync and real.network.bus.on_sync == real.clock.begin
+        assert real.periodic_sync and callable(real.network.bus.on_sync)
         assert native.periodic_sync and native.network.bus.on_sync is None    # seen as a received frame
         default = Master(fast, QuickVirtualBus("st-d"), sync_time=False)
         default.connect()
@@ -177,7 +178,8 @@ def test_thread_based_sender_reports_sync_before_the_drives_can_see_it(tmp_path)
 
 
 def test_cycle_clock_counts_cycles_and_overruns_on_syncs():
-    c = CycleClock(n_tpdos=2)
+    rx = np.full((1, 2), -1)
+    c = CycleClock(rx)
     assert c.wait_sync(0, 0.0) is None
     for _ in range(3):
         c.begin()
@@ -185,13 +187,36 @@ def test_cycle_clock_counts_cycles_and_overruns_on_syncs():
     assert c.wait_sync(1, 0.0) == 2              # the loop waiting for cycle 1 learns it lost one
     assert c.wait_sync(3, 0.0) is None
     assert c.passed(1) and not c.passed(2)       # RPDOs of cycle 1 now leave after SYNC 2: a miss
-    rx = np.full((1, 2), -1)
-    c.received(rx, 0, 0)
+    c.received(0, 0)
     assert not c.event.is_set()
-    c.received(rx, 0, 0)                         # a repeat does not count
+    c.received(0, 0)                             # a repeat does not count
     assert not c.event.is_set()
-    c.received(rx, 0, 1)
+    c.received(0, 1)
     assert c.wait_feedback(0.0) and (rx == 2).all()
+
+
+def test_cycle_clock_two_buses_out_of_phase():
+    """The second bus's SYNC (and its TPDOs) may be seen before the first bus's: they count for the
+    cycle they belong to, whichever receive thread runs first."""
+    rx = np.full((2, 2), -1)
+    c = CycleClock(rx, n_buses=2)
+    c.begin(bus=0)
+    c.begin(bus=1)
+    for k in (0, 1):
+        c.received(0, k, 0)
+        c.received(1, k, 1)
+    assert c.cycle == 0 and c.wait_feedback(0.0)
+    c.begin(bus=1)                               # bus 2's SYNC 1 and TPDOs first ...
+    c.received(1, 0, 1)
+    c.received(1, 1, 1)
+    assert c.cycle == 0 and (rx[1] == 1).all()
+    c.begin(bus=0)                               # ... then bus 1's: cycle 1 starts with two TPDOs in
+    assert c.cycle == 1 and c.missing == 2 and not c.event.is_set()
+    c.received(0, 0, 0)
+    c.received(0, 1, 0)
+    assert c.wait_feedback(0.0)
+    c.begin(5)                                   # the loop's SYNC: every bus at its cycle
+    assert c.bus_cycles == [5, 5] and c.missing == 4
 
 
 def test_profile_sync_source(tmp_path, fast):

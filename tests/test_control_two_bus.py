@@ -21,6 +21,7 @@ from coexos_id.control.sim.service import build_sim_device, start_pose
 from coexos_id.control.sim.vbus import QuickVirtualBus
 from coexos_id.experiments import protocol
 from coexos_id.model import params as params_lib
+from test_control_sync_task import KernelBus
 
 TWO_BUS = CONTROLLER_DIR / "coexos_two_bus.toml"
 SPEC = protocol.experiment("IV", plane_deg=90.0)
@@ -103,16 +104,18 @@ class _Spy:
         return out
 
 
-def _lockstep(profile, channels, duration_s=0.2):
+def _lockstep(profile, channels, duration_s=0.2, master_buses=None):
     """A lock-step session of the transparent mode on ``channels`` (one per bus of the layout),
-    built as ``session.run_session`` builds it, without files."""
+    built as ``session.run_session`` builds it, without files.  ``master_buses``: makes the master's
+    buses on those channels once the device has booted (default: plain virtual buses)."""
     p = params_lib.default_params()
     law = make_law(profile, "transparent", p, SPEC)
     law.comp.terms(start_pose(SPEC), np.zeros(5), n_iter=40)
     dev = build_sim_device(profile, [QuickVirtualBus(c) for c in channels], p, SPEC, sync_time=True)
     dev.start()
     estop = EStopInput(profile.estop.timeout_ms * 1e-3, profile.estop.required)
-    master = Master(profile, [QuickVirtualBus(c) for c in channels], estop=estop, sync_time=True)
+    buses = master_buses() if master_buses else [QuickVirtualBus(c) for c in channels]
+    master = Master(profile, buses, estop=estop, sync_time=True)
     loop = ControlLoop(profile, master, law, SafetyLayer(profile),
                        LoopConfig(mode="transparent", duration_s=duration_s, realtime=False, lockstep_wait_s=0.5),
                        estop=estop)
@@ -160,6 +163,26 @@ def test_two_channels_run_the_same_session_as_one(tmp_path, fast):
     assert len(r1.log) == len(r2.log)
     np.testing.assert_array_equal(r1.columns("q", "_rad"), r2.columns("q", "_rad"))
     np.testing.assert_array_equal(r1.columns("out", "_nm"), r2.columns("out", "_nm"))
+
+
+def test_two_channels_with_their_own_cyclic_sync(tmp_path, fast):
+    """The shipped two-bus profile's SYNC: a cyclic task per channel (stand-ins for the broadcast
+    manager, test_control_sync_task.py), the loop sending none; same session as the loop-driven one."""
+    ref, _ = _lockstep(fast, [f"cy-a-{tmp_path.name}", f"cy-b-{tmp_path.name}"])
+    periodic = dataclasses.replace(fast, bus=dataclasses.replace(fast.bus, sync_source="periodic"))
+    ch = [f"cy-c-{tmp_path.name}", f"cy-d-{tmp_path.name}"]
+    buses = []
+
+    def make():
+        buses.extend([KernelBus(ch[0], rpdos_per_cycle=2), KernelBus(ch[1], rpdos_per_cycle=3)])
+        return buses
+    res, dev = _lockstep(periodic, ch, master_buses=make)
+    assert res.events == [] and res.skipped_ticks == 0 and (res.column("fresh") == 1).all()
+    assert [b.syncs_via_send for b in buses] == [[], []]
+    n = len(res.log)                             # (the tasks may send one SYNC more before they stop)
+    assert n <= dev.sync_count <= n + 1 and all(n <= b.task.sent <= n + 1 for b in buses)
+    np.testing.assert_array_equal(ref.columns("q", "_rad"), res.columns("q", "_rad"))
+    np.testing.assert_array_equal(ref.columns("out", "_nm"), res.columns("out", "_nm"))
 
 
 def test_master_refuses_a_bus_count_unlike_the_layout(fast):

@@ -59,7 +59,8 @@ class Master:
         self._fb = Feedback(np.zeros(self.n, np.int64), np.zeros(self.n, np.int64), np.zeros(self.n, np.int64),
                             np.zeros(self.n, np.int64), np.full((self.n, 2), -1, np.int64),
                             np.zeros(3, np.int64), -1)
-        self.clock = CycleClock(2 * self.n)       # the cycle: SYNC index, TPDOs missing (cycle.py)
+        self._bus_of = bus_layout.joint_buses(profile)
+        self.clock = CycleClock(self._fb.rx_cycle, bus_layout.n_buses(profile))   # SYNC index, TPDOs missing
         self._lock = self.clock.lock
         self.periodic_sync = False                # SYNC from the interface's cyclic task (connect)
         self._sync_running = False
@@ -110,7 +111,8 @@ class Master:
             net.listeners.append(GuardedListener(self))
             self.networks.append(net)
         self.network = self.networks[0]
-        self._observe_sync(self.network.bus)      # the cycle follows the first channel's SYNC
+        for b, net in enumerate(self.networks):   # the loop's cycle is the first channel's SYNC
+            self._observe_sync(net, b)
 
     def connect(self) -> None:
         self._open_networks()
@@ -144,24 +146,26 @@ class Master:
         for net in self.networks:
             net.connect()
 
-    def _observe_sync(self, logged: LoggingBus) -> None:
+    def _observe_sync(self, net: canopen.Network, b: int) -> None:
         """``sync_source = "periodic"``: where the master sees each SYNC of the cyclic task (``cycle.py``).
         On SYNC time (lock-step simulation) a thread-based timer would run on the wall clock, not the
         simulation's: there the loop keeps sending SYNC unless the interface has its own cyclic task."""
-        self.periodic_sync = (self.profile.bus.sync_source == "periodic"
-                              and (logged.native_periodic or not self.sync_time))
+        logged = net.bus
+        if b == 0:
+            self.periodic_sync = (self.profile.bus.sync_source == "periodic"
+                                  and (logged.native_periodic or not self.sync_time))
         if not self.periodic_sync:
             return
         if logged.native_periodic:                # the kernel loops the broadcast manager's frames back
 
             def on_sync(can_id, data, timestamp) -> None:
                 try:
-                    self.clock.begin()
+                    self.clock.begin(bus=b)
                 except Exception as e:
                     self._report(Fault.BUS_ERROR, None, f"SYNC handler failed: {e!r}")
-            self.network.subscribe(cia402.SYNC_COB_ID, on_sync)
+            net.subscribe(cia402.SYNC_COB_ID, on_sync)
         else:                                     # python-can's sender thread, just before it sends
-            logged.on_sync = self.clock.begin
+            logged.on_sync = lambda: self.clock.begin(bus=b)
 
     def _sensor_node_cb(self, cob_id: int):
         """A separate torque-sensor node's PDO: each joint wired to it reads its INTEGER16."""
@@ -242,6 +246,7 @@ class Master:
         i = self.nodes.index(node)
         codec = (cia402.TPDO1, cia402.TPDO2)[k]
         own_sensor = self.joints[i].torque_sensor != "node"      # else the sensor node's PDO fills it
+        bus = self._bus_of[i]
 
         def cb(pdo_map) -> None:
             try:
@@ -252,7 +257,7 @@ class Master:
                         fb.torque_permille[i] = b
                 else:
                     fb.position_counts[i], fb.velocity_counts_s[i] = a, b
-                self.clock.received(fb.rx_cycle, i, k)
+                self.clock.received(i, k, bus)
             except Exception as e:
                 self._report(Fault.BUS_ERROR, self.joints[i].name, f"TPDO{k + 1} decode failed: {e!r}")
         return cb

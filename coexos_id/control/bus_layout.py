@@ -3,8 +3,9 @@
 ``[bus] layout = "single"`` (the default): every node on one channel.  ``layout = "two"``: the joints
 of ``second_bus_joints`` on a second channel, the other joints, the draw-wire module and the e-stop
 node on the first; each channel has its own SYNC at the profile's rate, the master's heartbeat and
-its own wire-time budget (``schedule.check_schedule`` checks each).  At 1 kHz one 1 Mbit/s channel
-cannot carry five drives' PDOs; ``controller/coexos_1khz_two_bus.toml`` splits them.
+its own wire-time budget (``schedule.check_schedule`` checks each).  One 1 Mbit/s channel carries
+five drives at 500 Hz; ``controller/coexos_two_bus.toml`` splits them 2 + 3 for 800 Hz (a channel
+of three drives does not fit 1 kHz either: ``controller/README.md``, "Two buses").
 """
 
 from __future__ import annotations

@@ -19,6 +19,11 @@ Two sources of SYNC (``[bus] sync_source`` of the profile, :data:`SYNC_SOURCES`)
     later SYNC than the one it waits for has lost whole cycles, and one whose RPDOs leave after the
     next SYNC was seen has missed its deadline (:meth:`CycleClock.passed`): both counted on the bus's
     SYNCs, not on the wall clock.
+
+Two buses (``bus_layout``): each has its own SYNC.  The loop's cycle is the first bus's; a TPDO is
+stamped with the cycle of its own bus's latest SYNC (the cyclic tasks of the two buses need not be
+in phase, and two receive threads need not deliver in order), and a cycle starts with the TPDOs
+already stamped with it counted in.
 """
 
 from __future__ import annotations
@@ -33,33 +38,46 @@ class CycleClock:
     """The cycle of the bus, shared by the receive callbacks (Notifier thread), the SYNC observer
     (Notifier or sender thread) and the control loop.  ``lock`` also guards the master's feedback."""
 
-    def __init__(self, n_tpdos: int):
+    def __init__(self, rx_cycle, n_buses: int = 1):
+        """``rx_cycle``: the master's (n, 2) cycle stamps of each drive's TPDO1/TPDO2 (-1: never)."""
         self.lock = threading.Lock()
         self._seen = threading.Condition(self.lock)
         self.event = threading.Event()            # every TPDO of the cycle is in
-        self.n_tpdos = n_tpdos
-        self.cycle = -1                           # SYNC index of the current cycle
+        self.rx_cycle = rx_cycle
+        self.cycle = -1                           # SYNC index of the current cycle (the first bus's)
+        self.bus_cycles = [-1] * n_buses          # each bus's latest SYNC
         self.missing = 0
         self.count = 0                            # SYNCs sent or seen
         self.seen_at = float("nan")               # perf_counter() of the latest SYNC
 
-    def begin(self, cycle: int | None = None) -> None:
-        """A SYNC went out or was seen: cycle ``cycle`` (``None``: the next one) starts."""
+    def begin(self, cycle: int | None = None, bus: int | None = None) -> None:
+        """A SYNC went out or was seen: cycle ``cycle`` (``None``: the next one) starts -- on every bus
+        (``bus=None``: the loop sends them all), or on bus ``bus`` (a cyclic task's SYNC seen)."""
         with self.lock:
+            if bus is not None and bus > 0:
+                self.bus_cycles[bus] += 1
+                return
             self.cycle = self.cycle + 1 if cycle is None else cycle
-            self.missing = self.n_tpdos
+            if bus is None:
+                self.bus_cycles = [self.cycle] * len(self.bus_cycles)
+            else:
+                self.bus_cycles[0] = self.cycle
+            self.missing = int((self.rx_cycle != self.cycle).sum())
             self.event.clear()
+            if self.missing <= 0:
+                self.event.set()
             self.seen_at = time.perf_counter()
             self.count += 1
             self._seen.notify_all()
 
-    def received(self, rx_cycle, i: int, k: int) -> None:
-        """TPDO ``k`` of drive ``i`` arrived (``rx_cycle``: the feedback's (n, 2) cycle stamps);
-        the event is set when the cycle's last one is in."""
+    def received(self, i: int, k: int, bus: int = 0) -> None:
+        """TPDO ``k`` of drive ``i`` (on bus ``bus``) arrived, stamped with its bus's cycle; the event
+        is set when the current cycle's last one is in."""
         with self.lock:
-            first = rx_cycle[i, k] != self.cycle
-            rx_cycle[i, k] = self.cycle
-            if first:
+            stamp = self.bus_cycles[bus] if bus else self.cycle
+            first = self.rx_cycle[i, k] != stamp
+            self.rx_cycle[i, k] = stamp
+            if first and stamp == self.cycle:
                 self.missing -= 1
                 if self.missing <= 0:
                     self.event.set()

@@ -3,7 +3,8 @@
 Each cycle ``k`` (period ``T`` from the profile)::
 
     sleep until t0 + k T          (real time; the lock-step simulation skips the sleep)
-    SYNC                          drives sample and answer with their TPDOs
+    SYNC                          drives sample and answer with their TPDOs (sync_source = "periodic":
+                                  instead, wait for SYNC k of the interface's cyclic task; cycle.py)
     wait for the TPDOs            at most feedback_wait_fraction * T
     faults from the receive side  EMCY, error frames, heartbeat watchdog, e-stop
     feedback checks               limits, spikes, staleness (safety layer)

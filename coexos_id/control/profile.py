@@ -377,7 +377,7 @@ def _check_joints(problems: list[str], joints: list[JointProfile], wall: float) 
             problems.append(f"[{t}] node_id = {j.node_id} is used by another joint")
 
 
-def check_schedule(profile: DeviceProfile) -> dict[str, float]:
+def check_schedule(profile: DeviceProfile) -> dict:
     """Raise :class:`ProfileError` if one cycle's traffic does not fit the SYNC period (``schedule``)."""
     try:
         return schedule.check_schedule(profile)

@@ -84,7 +84,7 @@ def _check_bus(profile, s: dict, n_buses: int) -> None:
     if s["total_us"] > s["period_us"]:
         fastest = 1e6 / s["total_us"]
         hint = ("" if n_buses > 1 else " or put the drives on two buses ([bus] layout = \"two\", "
-                "controller/coexos_1khz_two_bus.toml)")
+                "controller/coexos_two_bus.toml)")
         raise ScheduleError(
             f"{profile.path}: [bus] sync_hz = {profile.bus.sync_hz:g}: one cycle{where} needs {s['total_us']:.0f} us "
             f"(SYNC {s['sync_us']:.0f} + {n} drives' TPDOs {s['tpdo_us']:.0f} + compute {s['compute_us']:.0f} + "

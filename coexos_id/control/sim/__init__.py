@@ -6,7 +6,7 @@ node) on a python-can bus, in front of the native-engine plant of exoskeleton + 
                  JAX only to write its parameters when one is built), the light stand-in plant
     participant  the strapping pose and the simulated participant's muscles
     drives       the emulated CANopen nodes: CiA 402 drives, CiA 401 draw-wire module
-    device       all of it on one bus, advanced by SYNC
+    device       all of it on one bus (or one per channel: [bus] layout = "two"), advanced by SYNC
     vbus         python-can's virtual bus without its per-frame deep copies
     hub          a socketcand server sharing the simulated bus with other processes over loopback,
                  and the client the controller opens on it
