@@ -119,6 +119,10 @@ def main(argv=None) -> int:
         d = design_session(prior, prior_std, cfg, budget_s=args.budget, objective=args.objective,
                            progress=lambda line: print("design:", line, flush=True))
         designed = d.session
+        wd, wp = d.designed.relative_width95, d.protocol.relative_width95
+        print(f"design: predicted worst width {wd.max():.3f} vs paper {wp.max():.3f} (x{wp.max() / wd.max():.2f}), "
+              f"mean {wd.mean():.3f} vs {wp.mean():.3f} (x{wp.mean() / wd.mean():.2f}); left out: "
+              + "; ".join(f"{k}: {v[0]}" for k, v in d.refused.items()))
         print(f"design: {d.wall_time_s:.0f} s, expected {args.objective} criterion {d.criterion_designed:.4g} "
               f"(paper's protocol {d.criterion_protocol:.4g})")
         if args.save_session:

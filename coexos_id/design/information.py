@@ -97,6 +97,26 @@ def _batch_information(trials, truth: params.Params, cfg: FitConfig, sim: Simula
     return out
 
 
+# A trial whose information changes by more than this factor when the central-difference step is
+# divided by SMOOTHNESS_STEP_DIVISOR is not informative the way Gauss-Newton assumes: its sensitivity
+# comes from the sliders' stick-slip switching (a breakaway earlier or later), which moves with the
+# step, and a fit of it stops in one of many local minima with intervals that miss (measured:
+# benchmarks/excitation_design/README.md, "Smoothness").
+SMOOTHNESS_FACTOR = 2.0
+SMOOTHNESS_STEP_DIVISOR = 3.0
+
+
+def step_sensitivity(info_h: np.ndarray, info_small: np.ndarray, rel_floor: float = 1e-6) -> float:
+    """The largest factor by which a parameter's information (``sqrt(F_jj)``) changes between two
+    difference steps (parameters with next to no information are left out)."""
+    a, b = np.sqrt(np.clip(np.diag(info_h), 0, None)), np.sqrt(np.clip(np.diag(info_small), 0, None))
+    big = np.maximum(a, b) > rel_floor * max(a.max(), b.max(), 1e-300)
+    if not big.any():
+        return 1.0
+    r = np.maximum(a[big], 1e-300) / np.maximum(b[big], 1e-300)
+    return float(np.exp(np.abs(np.log(r)).max()))
+
+
 @dataclasses.dataclass(frozen=True)
 class Prediction:
     """The predicted covariance of a session's relative parameters, and what it says."""

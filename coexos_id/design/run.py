@@ -40,7 +40,7 @@ class DesignResult:
     objective: str
     draws: int
     candidates: int
-    refused: dict                             # candidate id -> the task check's problems
+    refused: dict                             # candidate id -> why it was left out (task check, smoothness)
     wall_time_s: float
 
 
@@ -92,9 +92,20 @@ def design_session(prior: params.Params, prior_std: dict[str, float], cfg: FitCo
     paper = session_plan.paper_protocol(budget_s)
     sim = Simulator(side, sex, cfg.substeps, timestep=cfg.timestep_s)
     P = information.relative_prior_precision(names, prior, prior_std)
-    infos, paper_infos = [], []
-    for k, truth in enumerate(prior_draws(prior, prior_std, names, draws, seed)):
-        progress(f"draw {k + 1}/{draws}: the information of {len(cands)} candidates and of the paper's protocol")
+    truths = prior_draws(prior, prior_std, names, draws, seed)
+    progress(f"smoothness: the information of {len(cands)} candidates at two difference steps")
+    first = information.trial_information(cands, prior, cfg, sim)
+    rough = _rough(cands, first, information.trial_information(
+        cands, prior, dataclasses.replace(cfg, fd_step=cfg.fd_step / information.SMOOTHNESS_STEP_DIVISOR), sim))
+    refused.update(rough)
+    keep = [i for i, t in enumerate(cands) if t.id not in rough]
+    cands = [cands[i] for i in keep]
+    if not cands:
+        raise DesignError("every candidate's information depends on the difference step (stick-slip switching): "
+                          "nothing to design with")
+    infos, paper_infos = [[first[i] for i in keep]], [information.trial_information(paper.trials, prior, cfg, sim)]
+    for k, truth in enumerate(truths[1:], start=2):
+        progress(f"draw {k}/{draws}: the information of {len(cands)} candidates and of the paper's protocol")
         infos.append(information.trial_information(cands, truth, cfg, sim))
         paper_infos.append(information.trial_information(paper.trials, truth, cfg, sim))
     chosen = search.choose(infos, [t.duration_s for t in cands], budget_s, P, objective)
@@ -111,6 +122,18 @@ def design_session(prior: params.Params, prior_std: dict[str, float], cfg: FitCo
         search.expected_criterion(infos, P, order, objective),
         search.expected_criterion(paper_infos, P, list(range(len(paper.trials))), objective),
         objective, draws, len(cands), refused, time.perf_counter() - t0)
+
+
+def _rough(cands, info_h, info_small) -> dict[str, list[str]]:
+    """Candidates whose information changes with the difference step (``information.step_sensitivity``)."""
+    out = {}
+    for t, a, b in zip(cands, info_h, info_small):
+        f = information.step_sensitivity(a, b)
+        if f > information.SMOOTHNESS_FACTOR:
+            out[t.id] = [f"its information changes {f:.1f}x when the difference step is divided by "
+                         f"{information.SMOOTHNESS_STEP_DIVISOR:g} (stick-slip switching: not what Gauss-Newton "
+                         "can use)"]
+    return out
 
 
 def session_trial_block(trial: session_plan.SessionTrial) -> str:
