@@ -148,7 +148,9 @@ def register(sub) -> None:
     p.add_argument("--duration", type=argtypes.number("s", gt=0), default=None, metavar="S",
                    help="length of the run phase [s] (default: the task, passive/assist; required otherwise)")
     p.add_argument("--interface", default="socketcan", help="python-can interface of the device (default: %(default)s)")
-    p.add_argument("--channel", default="can0", help="python-can channel (default: %(default)s)")
+    p.add_argument("--channel", default="can0",
+                   help="python-can channel; a profile with [bus] layout = \"two\" needs both, in the profile's "
+                        "channel order: --channel can0,can1 (default: %(default)s)")
     p.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra python-can argument, e.g. --bus-option fd=false (repeatable; default: none)")
     p.add_argument("--sync-hz", type=float, default=None, metavar="HZ", help="control rate (profile's sync_hz)")
@@ -189,7 +191,9 @@ def _register_sim_device(sub) -> None:
                    help="device profile the simulated drives present (default: controller/coexos.toml)")
     p.add_argument("--port", type=int, default=29536,
                    help="TCP port on 127.0.0.1 (0: any free port; default: %(default)s)")
-    p.add_argument("--channel", default="coexos-sim", help="channel name clients open (default: %(default)s)")
+    p.add_argument("--channel", default="coexos-sim",
+                   help="channel name clients open; a two-bus profile is served as NAME and NAME-2, the second "
+                        "on PORT + 1 (default: %(default)s)")
     p.add_argument("--sync-hz", type=float, default=None, metavar="HZ",
                    help="expected control rate (the device adopts the master's 0x1006 anyway)")
     p.add_argument("--duration", type=argtypes.number("s", gt=0), default=None, metavar="S",

@@ -13,18 +13,21 @@ data set that uses those stamps would be biased by exactly these offsets; the tr
 time and stores the offsets in its metadata.  Gaps (a TPDO missing after a SYNC) of up to
 ``max_gap_samples`` are interpolated linearly; longer ones are an error naming the stream and the
 time, or -- ``on_gap="truncate"`` -- end the trial before them.
+
+A profile with ``[bus] layout = "two"`` decodes each channel of the log against its own SYNC and
+pairs the channels' SYNCs by count (``canlog_channels``: what that assumes, and what is checked).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import can
 import numpy as np
 
-from coexos_id.control import cia402
+from coexos_id.control import bus_layout, cia402
+from coexos_id.control.canlog_channels import ChannelError, CobIds, merge_channels, offset_stats, split_channels
 from coexos_id.control.profile import DeviceProfile
 from coexos_id.data import trialio
 
@@ -49,7 +52,7 @@ class CanImport:
             out.append(f"  {name:<16} offset after SYNC: min {s['min_s'] * 1e6:8.1f} us, p5 {s['p05_s'] * 1e6:8.1f} us, "
                        f"median {s['median_s'] * 1e6:8.1f} us, p95 {s['p95_s'] * 1e6:8.1f} us, max {s['max_s'] * 1e6:8.1f} us "
                        f"({s['frames']} frames)")
-        for key in ("interpolated", "emcy", "error_frames", "unknown_frames", "duplicates"):
+        for key in ("interpolated", "emcy", "error_frames", "unknown_frames", "duplicates", "channels"):
             if r.get(key):
                 out.append(f"  {key.replace('_', ' ')}: {r[key]}")
         if r.get("incomplete_log"):
@@ -133,60 +136,10 @@ def read_log(path: str | Path, *, partial: bool = False) -> list:
     return got.messages
 
 
-def _stat(x) -> dict:
-    x = np.asarray(x, float)
-    q = np.percentile(x, [0, 5, 50, 95, 100]) if len(x) else np.full(5, math.nan)
-    return dict(zip(("min_s", "p05_s", "median_s", "p95_s", "max_s"), map(float, q))) | {"frames": int(len(x))}
-
-
-@dataclasses.dataclass(frozen=True)
-class _CobIds:
-    """The COB-IDs of one profile's session: PDOs by drive index, EMCY by joint, everything known."""
-    tpdo1: dict
-    tpdo2: dict
-    rpdo1: dict
-    draw_wire: int | None
-    emcy: dict
-    known: frozenset
-
-    @staticmethod
-    def of(profile: DeviceProfile) -> "_CobIds":
-        joints = profile.joints
-        tp1 = {0x180 + j.node_id: i for i, j in enumerate(joints)}
-        tp2 = {0x280 + j.node_id: i for i, j in enumerate(joints)}
-        rp1 = {0x200 + j.node_id: i for i, j in enumerate(joints)}
-        dw_cob = 0x180 + profile.draw_wire.node_id if profile.draw_wire is not None else None
-        known = ({cia402.SYNC_COB_ID, cia402.NMT_COB_ID} | set(tp1) | set(tp2) | set(rp1)
-                 | {0x700 + j.node_id for j in joints} | {0x80 + j.node_id for j in joints}
-                 | {0x580 + j.node_id for j in joints} | {0x600 + j.node_id for j in joints}
-                 | {0x700 + profile.bus.master_node_id})
-        if profile.draw_wire is not None:
-            n = profile.draw_wire.node_id
-            known |= {dw_cob, 0x700 + n, 0x80 + n, 0x580 + n, 0x600 + n}
-        if profile.estop is not None:
-            known.add(profile.estop.cob_id)
-        return _CobIds(tp1, tp2, rp1, dw_cob, {0x80 + j.node_id: j.name for j in joints}, frozenset(known))
-
-    def pdo(self, cid: int, data: bytes):
-        """``(kind, drive index, values)`` of a PDO frame ("tpdo1", "tpdo2", "rpdo1", "dw"), or None."""
-        try:
-            if cid in self.tpdo1 and len(data) >= cia402.TPDO1.size:
-                return "tpdo1", self.tpdo1[cid], cia402.TPDO1.unpack_from(data)
-            if cid in self.tpdo2 and len(data) >= cia402.TPDO2.size:
-                return "tpdo2", self.tpdo2[cid], cia402.TPDO2.unpack_from(data)
-            if cid in self.rpdo1 and len(data) >= cia402.RPDO1.size:
-                return "rpdo1", self.rpdo1[cid], cia402.RPDO1.unpack_from(data)
-            if cid == self.draw_wire and len(data) >= cia402.DRAW_WIRE.size:
-                return "dw", -1, cia402.DRAW_WIRE.unpack_from(data)
-        except Exception:
-            pass
-        return None
-
-
 def decode(messages, profile: DeviceProfile, *, source: str = "log") -> dict:
     """Per-SYNC arrays of the drives' raw feedback and the reception offsets of every stream."""
     joints = profile.joints
-    ids = _CobIds.of(profile)
+    ids = CobIds.of(profile)
     t_sync: list[float] = []
     rows: list[dict] = []
     lat = {f"{j.name}.tpdo1": [] for j in joints} | {f"{j.name}.tpdo2": [] for j in joints}
@@ -228,9 +181,27 @@ def decode(messages, profile: DeviceProfile, *, source: str = "log") -> dict:
         raise CanLogError(f"{source}: {len(t_sync)} SYNC frames (COB-ID 0x080); a trial needs the synchronous "
                           f"PDO traffic of a control session")
     out = _per_sync(rows, np.asarray(t_sync))
-    out["offsets"] = {s: _stat(v) for s, v in lat.items()}
+    out["offsets"] = {s: offset_stats(v) for s, v in lat.items()}
     out["emcy"], out["error_frames"], out["unknown_frames"], out["duplicates"] = emcy, errors, unknown, duplicates
     return out
+
+
+def decode_layout(messages, profile: DeviceProfile, *, source: str = "log", timed: bool = True) -> dict:
+    """:func:`decode` of a log of the profile's layout: one bus as it is (refused if SYNCs come on
+    several channels); two buses each channel against its own SYNC, paired per cycle
+    (``canlog_channels``, which says what is assumed; ``timed``: the stamps are the bus's, so pairs
+    of SYNCs of different cycles are looked for)."""
+    if bus_layout.n_buses(profile) == 1:
+        if len(chans := {m.channel for m in messages if m.arbitration_id == cia402.SYNC_COB_ID}) > 1:
+            raise CanLogError(f"{source}: SYNC frames on {len(chans)} channels ({', '.join(map(repr, chans))}) but "
+                              f"{profile.path.name} has one bus; decode it with the profile of its layout")
+        return decode(messages, profile, source=source)
+    try:
+        parts, channels = split_channels(messages, profile)
+    except ChannelError as e:
+        raise CanLogError(f"{source}: {e}") from None
+    decs = [decode(m, profile, source=f"{source} (channel {channels[b]!r}, bus {b + 1})") for b, m in enumerate(parts)]
+    return merge_channels(decs, profile, check_pairs=timed)
 
 
 def _per_sync(rows: list[dict], t_sync: np.ndarray) -> dict:
@@ -295,7 +266,7 @@ def import_can_log(path: str | Path, profile: DeviceProfile, *, max_gap_samples:
     got = scan_log(path) if messages is None else LogScan(list(messages))
     if got.problem and not partial:
         raise CanLogError(got.refusal(path))
-    dec = decode(got.messages, profile, source=str(path))
+    dec = decode_layout(got.messages, profile, source=str(path), timed=sync_period_s is None)
     lo, hi = _complete_span(dec, profile, path)
     t_first = float(dec["t_sync"][lo])
     t = dec["t_sync"][lo:hi] - t_first         # relative first: epoch stamps carry only ~0.2 us
@@ -307,6 +278,11 @@ def import_can_log(path: str | Path, profile: DeviceProfile, *, max_gap_samples:
                           f"the log is not in time order")
     streams, have_dw = _streams(dec, profile, lo, hi, passive_locked, path)
     cols, interpolated, cut, cut_reason = _filled(streams, t, max_gap_samples, on_gap, path)
+    if cut is None and (unpaired := (dec.get("channels") or {}).get("unpaired_from")) is not None:
+        if on_gap == "error":
+            raise CanLogError(f"{path}: from SYNC {unpaired} (t = {t[-1]:.4f} s) the two channels' SYNCs are of "
+                              f"different cycles (a SYNC missing on one); pass --truncate to end the trial before it")
+        cut, cut_reason = len(t), f"SYNC {unpaired}: the channels' SYNCs no longer pair (one lost)"
     if cut is not None:
         if cut < 2:
             raise CanLogError(f"{path}: the first samples already have a gap ({cut_reason}); nothing to import")
@@ -322,7 +298,7 @@ def import_can_log(path: str | Path, profile: DeviceProfile, *, max_gap_samples:
               "error_frames": dec["error_frames"], "unknown_frames": dec["unknown_frames"],
               "duplicates": dec["duplicates"], "truncated_at_s": None if cut is None else float(t[-1] - t[0]),
               "truncated_reason": cut_reason, "first_sample_epoch_s": t_first,
-              "first_sync_index": lo, "incomplete_log": got.problem}
+              "first_sync_index": lo, "incomplete_log": got.problem, "channels": dec.get("channels")}
     m = {"source": "coexos-id import-can", "can_log": str(path), "profile": str(profile.path),
          "sample_rate_hz": rate, "time_base": ("SYNC count x period (lock-step simulation)" if sync_period_s else
                                                "SYNC time stamps (CiA 301 synchronous PDOs sample at SYNC)"),

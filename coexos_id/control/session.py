@@ -3,6 +3,8 @@
 Everything that reads or writes files happens here, before and after the loop.  A task the device
 may not run (``task_check``: walls, speed, acceleration, torque) is refused before anything starts.
 :func:`run_trials` runs a session file's trials one after the other, each into ``out_dir/<trial id>/``.
+A profile with ``[bus] layout = "two"`` runs on one python-can bus per channel (``session_buses``;
+``channel = "can0,can1"`` on the device) and its trial is decoded channel by channel (``canlog``).
 Outputs in ``out_dir`` (refused if it exists, unless ``overwrite``)::
 
     bus.blf              every frame sent and received (finalised on a clean stop)
@@ -16,13 +18,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
 
-from coexos_id.control import canlog, realtime
-from coexos_id.control.bus import Master, MasterError
+from coexos_id.control import canlog, realtime, session_buses
+from coexos_id.control.bus import Master
 from coexos_id.control.buslog import BusLog
 from coexos_id.control.loop import ControlLoop, LoopConfig
 from coexos_id.control.profile import DEFAULT_PROFILE, DeviceProfile, load_profile
@@ -40,7 +41,7 @@ class SessionConfig:
     duration_s: float | None = None
     sim: bool = False
     interface: str = "socketcan"
-    channel: str = "can0"
+    channel: str = "can0"                  # layout "two": both, in the profile's order ("can0,can1")
     bus_kwargs: tuple = ()                 # extra python-can arguments, (key, value) pairs
     sync_hz: float | None = None
     spec: object = None                    # the task: protocol.TrialSpec or session_plan.SessionTrial
@@ -117,6 +118,8 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
     from coexos_id.model import params as params_lib
     spec = _spec(cfg)
     profile = _session_profile(cfg)
+    if not cfg.sim:
+        session_buses.channel_names(cfg.channel, profile)    # a count unlike the layout: refused first
     p = paramfile.load(cfg.params_path) if cfg.params_path else params_lib.default_params()
     check_task(cfg, profile, spec, p)            # refused before anything is opened or written
     law = make_law(profile, cfg.mode, p, spec, side=cfg.side, sex=cfg.sex, feedforward=cfg.feedforward)
@@ -124,7 +127,8 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
     out = Path(cfg.out_dir)
     prepare_out_dir(out, cfg.overwrite)
     truth = paramfile.load(cfg.plant_params_path) if (cfg.sim and cfg.plant_params_path) else p
-    inner, device, child = _open_bus(cfg, profile, spec, truth)      # real time: SCHED_FIFO from here on
+    # one python-can bus per channel of the layout; real time: SCHED_FIFO from here on
+    inner, device, child = session_buses.open_buses(cfg, profile, spec, truth)
     try:
         bus_log = BusLog(out / "bus.blf") if cfg.bus_log else None
     except BaseException:
@@ -132,7 +136,8 @@ def run_session(cfg: SessionConfig, *, on_ready=None) -> SessionResult:
         realtime.normal_priority()
         raise
     master_faults = [f for f in cfg.faults if f.kind in MASTER_SIDE]
-    master_bus = (FaultyBus(inner, master_faults, SyncClock(profile.bus.period_s), count_sync=True)
+    clock = SyncClock(profile.bus.period_s)
+    master_bus = ([FaultyBus(b, master_faults, clock, count_sync=k == 0) for k, b in enumerate(inner)]
                   if master_faults else inner)
     estop = (EStopInput(profile.estop.timeout_ms * 1e-3, profile.estop.required) if profile.estop is not None else None)
     master = Master(profile, master_bus, bus_log=bus_log, estop=estop, sync_time=cfg.sim and not cfg.realtime)
@@ -173,6 +178,8 @@ def run_trials(cfg: SessionConfig, trials, session_name: str, *, on_ready=None, 
     from coexos_id.model import paramfile
     from coexos_id.model import params as params_lib
     profile = _session_profile(cfg)
+    if not cfg.sim:
+        session_buses.channel_names(cfg.channel, profile)
     outs = [Path(cfg.out_dir) / t.id for t in trials]
     if not cfg.overwrite and (taken := [str(o) for o in outs if o.exists()]):
         raise FileExistsError(f"{', '.join(taken)} exist(s); pass --overwrite to replace")
@@ -233,55 +240,6 @@ def _close_device(device, child) -> None:
         device.stop()
     if child is not None:
         stop_child(child)
-
-
-def _open_bus(cfg: SessionConfig, profile: DeviceProfile, spec, truth):
-    """The master's python-can bus -> ``(bus, simulated device in this process, device's process)``:
-    the simulated device in this process (lock-step, or the light plant), in its own (real time), or
-    the real interface.  Raises :class:`MasterError` naming the bus when it cannot be opened.
-
-    With ``rt_priority`` (real time) this thread turns ``SCHED_FIFO`` here: before the in-process
-    device's threads start, after the device's own process is spawned (it sets its own once it is
-    built), so every thread the session starts afterwards -- bus log, loop log, the bus's
-    receive thread -- inherits it and none of them can hold the GIL while preempted."""
-    prioritize = (lambda: realtime.set_fifo_priority(cfg.rt_priority)) if cfg.realtime and cfg.rt_priority \
-        else (lambda: None)
-    import can
-
-    from coexos_id.control.sim.hub import SocketcandClient
-    from coexos_id.control.sim.service import build_sim_device, spawn_sim_device, stop_child
-    from coexos_id.control.sim.vbus import QuickVirtualBus
-    device = child = None
-    try:
-        if cfg.sim and (not cfg.realtime or cfg.plant == "light"):
-            # lock-step (or the light plant, cheap enough to share the process): virtual bus in this process
-            channel = f"coexos-sim-{uuid.uuid4().hex[:8]}"
-            prioritize()
-            device = build_sim_device(profile, QuickVirtualBus(channel), truth, spec,
-                                      side=cfg.side, sex=cfg.sex, participant=cfg.participant, effort=cfg.effort,
-                                      faults=cfg.faults, seed=cfg.seed, sync_time=not cfg.realtime, plant=cfg.plant,
-                                      metrics=cfg.plant_metrics)
-            device.start()
-            return QuickVirtualBus(channel), device, None
-        if cfg.sim:                                  # real time: device in its own process, loopback TCP
-            child, port, channel = spawn_sim_device(
-                profile, spec, params_path=cfg.plant_params_path or cfg.params_path, participant=cfg.participant,
-                effort=cfg.effort, faults=cfg.faults, side=cfg.side, sex=cfg.sex, seed=cfg.seed, plant=cfg.plant,
-                rt_priority=cfg.rt_priority)
-            prioritize()
-            return SocketcandClient("127.0.0.1", port, channel), None, child
-        prioritize()
-        try:
-            return (can.Bus(interface=cfg.interface, channel=cfg.channel, bitrate=profile.bus.bitrate,
-                            **dict(cfg.bus_kwargs)), None, None)
-        except (ValueError, TypeError) as e:       # bad arguments for that interface
-            raise can.CanError(str(e)) from None
-    except (can.CanError, OSError, ImportError) as e:
-        realtime.normal_priority()
-        if child is not None:
-            stop_child(child)
-        where = "the simulated device's bus" if cfg.sim else f"CAN interface {cfg.interface!r} channel {cfg.channel!r}"
-        raise MasterError(f"cannot open {where}: {e}") from None
 
 
 def _write_trial(cfg: SessionConfig, profile: DeviceProfile, spec, result: RunResult, law, out: Path,

@@ -2,7 +2,8 @@
 (``coexos-id sim-device``), and started and stopped by a controlled session (``control --sim``).
 
 Real time (``control --sim``): the device runs in a child process behind a socketcand server on
-loopback (:mod:`.hub`); the controller opens :class:`hub.SocketcandClient` on it.  Two processes,
+loopback (:mod:`.hub`; one per channel of a two-bus layout); the controller opens
+:class:`hub.SocketcandClient` on it (on each).  Two processes,
 two GILs: the emulated drives and the plant never hold up the control loop's thread, and on two
 cores each process has one.  Lock-step (``--lockstep``) and the light stand-in plant keep the
 device in the session's process on a virtual bus (``session``).
@@ -16,7 +17,7 @@ import sys
 import threading
 import time
 
-from coexos_id.control import realtime
+from coexos_id.control import bus_layout, realtime
 from coexos_id.control.bus import MasterError
 from coexos_id.control.profile import DeviceProfile
 
@@ -67,8 +68,9 @@ def build_sim_device(profile: DeviceProfile, bus, p, spec, *, side="right", sex=
 def spawn_sim_device(profile: DeviceProfile, spec, *, params_path=None, participant="relaxed", effort=1.0,
                      faults=(), side="right", sex="male", seed=0, plant="mujoco", rt_priority: int | None = None,
                      timeout_s: float = 180.0):
-    """Start ``coexos-id sim-device`` in a child process on a free loopback port; returns
-    ``(process, port, channel)`` once it listens.  ``params_path``: the plant's parameters."""
+    """Start ``coexos-id sim-device`` in a child process on free loopback ports; returns
+    ``(process, ports, channels)`` (one per channel of the profile's layout) once it listens on all.
+    ``params_path``: the plant's parameters."""
     import subprocess
     channel = "coexos-sim"
     cmd = [sys.executable, "-m", "coexos_id.cli", "sim-device", "--port", "0", "--channel", channel,
@@ -84,13 +86,16 @@ def spawn_sim_device(profile: DeviceProfile, spec, *, params_path=None, particip
             cmd += ["--fault", f.text]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
     t_end = time.time() + timeout_s
+    ports, channels = [], []
     while time.time() < t_end:
         line = proc.stdout.readline()
         if not line:
             break
-        if line.startswith("listening "):
-            port = int(line.split()[1].rsplit(":", 1)[1])
-            return proc, port, channel
+        if line.startswith("listening "):          # "listening 127.0.0.1:PORT channel NAME ..."
+            ports.append(int(line.split()[1].rsplit(":", 1)[1]))
+            channels.append(line.split()[3])
+            if len(ports) == bus_layout.n_buses(profile):
+                return proc, ports, channels
     stop_child(proc)
     raise MasterError(f"the simulated device did not start (exit code {proc.poll()}); run `coexos-id sim-device` "
                       f"alone to see why")
@@ -116,19 +121,33 @@ def serve_sim_device(profile: DeviceProfile, p, spec, *, port: int = 29536, chan
                      plant: str = "mujoco", rt_priority: int | None = None):
     """Run the simulated device in real time behind a socketcand server on 127.0.0.1:``port``
     until ``duration_s``, Ctrl-C, or (``stop_on_stdin_eof``) the parent closing our stdin.
-    ``rt_priority``: ``SCHED_FIFO`` for the device's threads (:func:`realtime.set_fifo_priority`)."""
+    ``rt_priority``: ``SCHED_FIFO`` for the device's threads (:func:`realtime.set_fifo_priority`).
+    A two-bus layout (``bus_layout``) is served as two channels, ``channel`` and ``channel-2``, each
+    behind its own server (the second on ``port + 1``, or any free port with ``port = 0``); one
+    ``listening`` line per channel, in the profile's channel order."""
     from coexos_id.control.sim.hub import SocketcandHub
     from coexos_id.control.sim.vbus import QuickVirtualBus
     realtime.configure_threads()
-    device = build_sim_device(profile, QuickVirtualBus(channel), p, spec, side=side, sex=sex,
+    channels = [channel] + [f"{channel}-{b + 1}" for b in range(1, bus_layout.n_buses(profile))]
+    buses = [QuickVirtualBus(c) for c in channels]
+    device = build_sim_device(profile, buses if len(buses) > 1 else buses[0], p, spec, side=side, sex=sex,
                               participant=participant, effort=effort, faults=faults, seed=seed, sync_time=False,
                               metrics=False, plant=plant)
     if rt_priority:
         realtime.set_fifo_priority(rt_priority)  # before the hub's and the device's threads start
-    hub = SocketcandHub(channel, port)
+    hubs = []
+    try:
+        for b, c in enumerate(channels):
+            hubs.append(SocketcandHub(c, port + b if port else 0))
+    except BaseException:
+        for h in hubs:
+            h.close()
+        raise
     realtime.freeze_heap()
     device.start()
-    print(f"listening 127.0.0.1:{hub.port} channel {channel} (python-can interface socketcand)", file=out, flush=True)
+    for h in hubs:
+        print(f"listening 127.0.0.1:{h.port} channel {h.channel} (python-can interface socketcand)", file=out,
+              flush=True)
     done = threading.Event()
     if stop_on_stdin_eof:
         def watch():
@@ -143,5 +162,6 @@ def serve_sim_device(profile: DeviceProfile, p, spec, *, port: int = 29536, chan
         pass
     finally:
         device.stop()
-        hub.close()
+        for h in hubs:
+            h.close()
     return device
