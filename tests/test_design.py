@@ -145,3 +145,11 @@ def test_design_command_end_to_end(tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
     assert main(argv[:-4] + ["--blocks", "hop", "--overwrite"]) == 2
     assert "--blocks 'hop'" in capsys.readouterr().err
+
+
+def test_step_sensitivity_flags_information_that_moves_with_the_step():
+    F = np.diag([4.0, 1.0, 0.0])
+    assert information.step_sensitivity(F, F) == pytest.approx(1.0)
+    # sqrt-information of one parameter 3x larger at the smaller step; the uninformed one is ignored
+    assert information.step_sensitivity(F, np.diag([36.0, 1.0, 0.0])) == pytest.approx(3.0)
+    assert information.step_sensitivity(np.diag([36.0, 1.0, 0.0]), F) == pytest.approx(3.0)
