@@ -223,11 +223,29 @@ def test_profile_sync_source(tmp_path, fast):
     from coexos_id.control.profile import ProfileError
     text = DEFAULT_PROFILE.read_text()
     bad = tmp_path / "p.toml"
-    bad.write_text(text.replace("sync_hz = 500", 'sync_hz = 500\nsync_source = "kernel"'))
+    assert 'sync_source = "auto"' in text
+    bad.write_text(text.replace('sync_source = "auto"', 'sync_source = "kernel"'))
     for f in ("cia402_drive.eds", "cia401_drawwire.eds"):
         (tmp_path / f).write_bytes((DEFAULT_PROFILE.parent / f).read_bytes())
-    with pytest.raises(ProfileError, match=r"sync_source = 'kernel' must be one of loop, periodic"):
+    with pytest.raises(ProfileError, match=r"sync_source = 'kernel' must be one of loop, periodic, auto"):
         load_profile(bad)
     good = tmp_path / "q.toml"
-    good.write_text(text.replace("sync_hz = 500", 'sync_hz = 500\nsync_source = "periodic"'))
-    assert load_profile(good).bus.sync_source == "periodic" and fast.bus.sync_source == "loop"
+    good.write_text(text.replace('sync_source = "auto"', 'sync_source = "periodic"'))
+    assert load_profile(good).bus.sync_source == "periodic" and fast.bus.sync_source == "auto"
+
+
+def test_auto_sync_source_is_the_kernel_task_only_where_the_interface_has_one():
+    """``sync_source = "auto"``: periodic on a bus with a kernel cyclic task, the loop's SYNC elsewhere."""
+    import types
+
+    from coexos_id.control.bus import Master
+    for native, expected in ((True, True), (False, False)):
+        m = Master.__new__(Master)
+        m.profile = types.SimpleNamespace(bus=types.SimpleNamespace(sync_source="auto"))
+        m.sync_time = False
+        m.periodic_sync = None
+        bus = types.SimpleNamespace(native_periodic=native, on_sync=None)
+        net = types.SimpleNamespace(bus=bus, subscribe=lambda *a: None)
+        m.clock = types.SimpleNamespace(begin=lambda bus=0: None)
+        m._observe_sync(net, 0)
+        assert m.periodic_sync is expected

@@ -152,8 +152,9 @@ class Master:
         simulation's: there the loop keeps sending SYNC unless the interface has its own cyclic task."""
         logged = net.bus
         if b == 0:
-            self.periodic_sync = (self.profile.bus.sync_source == "periodic"
-                                  and (logged.native_periodic or not self.sync_time))
+            source = self.profile.bus.sync_source
+            self.periodic_sync = ((source == "periodic" and (logged.native_periodic or not self.sync_time))
+                                  or (source == "auto" and logged.native_periodic))
         if not self.periodic_sync:
             return
         if logged.native_periodic:                # the kernel loops the broadcast manager's frames back

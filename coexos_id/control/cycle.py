@@ -19,6 +19,11 @@ Two sources of SYNC (``[bus] sync_source`` of the profile, :data:`SYNC_SOURCES`)
     later SYNC than the one it waits for has lost whole cycles, and one whose RPDOs leave after the
     next SYNC was seen has missed its deadline (:meth:`CycleClock.passed`): both counted on the bus's
     SYNCs, not on the wall clock.
+``auto``
+    ``periodic`` where the interface has a kernel-timed cyclic task (SocketCAN's broadcast manager:
+    ``LoggingBus.native_periodic``), ``loop`` elsewhere (python-can's ``virtual`` bus of the
+    lock-step simulation, socketcand): no Python pause can delay a SYNC on a real SocketCAN bus, and
+    the simulation keeps the cycle it needs.  ``controller/coexos.toml`` sets it.
 
 Two buses (``bus_layout``): each has its own SYNC.  The loop's cycle is the first bus's; a TPDO is
 stamped with the cycle of its own bus's latest SYNC (the cyclic tasks of the two buses need not be
@@ -31,7 +36,7 @@ from __future__ import annotations
 import threading
 import time
 
-SYNC_SOURCES = ("loop", "periodic")
+SYNC_SOURCES = ("loop", "periodic", "auto")
 
 
 class CycleClock:
