@@ -85,7 +85,7 @@ def plot_trajectory(d: DesignResult, out: Path, dt: float = 0.01) -> Path:
         for j in range(5):
             ax.plot(t, np.degrees(q[:, j]), color=colours[j], lw=1.3, label=JOINT_LABELS[j] if k == 0 else None)
         ax.axvline(t0, color="0.6", lw=0.8)
-        ax.text(t0 + 0.2, ax.get_ylim()[1] if k else 125, tr.id.split("-", 1)[-1], fontsize=7, va="top", rotation=90)
+        ax.text(t0 + 0.2, 150.0, tr.id.split("-", 1)[-1], fontsize=7, va="top", rotation=90)
         t0 = t[-1] + dt
     ax.set_xlabel("session time [s] (trials back to back; locks and straps change between them)")
     ax.set_ylabel("joint angle [deg]")

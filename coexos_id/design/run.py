@@ -112,8 +112,7 @@ def design_session(prior: params.Params, prior_std: dict[str, float], cfg: FitCo
     if not chosen:
         raise DesignError(f"no candidate fits a budget of {budget_s:g} s (the shortest is "
                           f"{min(t.duration_s for t in cands):.1f} s)")
-    session = _ordered_session(cands, chosen, budget_s, objective)
-    order = [cands.index(next(c for c in cands if session_trial_block(t) == c.id)) for t in session.trials]
+    session, order = _ordered_session(cands, chosen, budget_s, objective)
     flat = params.to_flat(prior)
     return DesignResult(
         session, paper, names, np.array([flat[n] for n in names]),
@@ -136,18 +135,15 @@ def _rough(cands, info_h, info_small) -> dict[str, list[str]]:
     return out
 
 
-def session_trial_block(trial: session_plan.SessionTrial) -> str:
-    """The candidate block a designed trial came from (its id after ``Snn-``)."""
-    return trial.id.split("-", 1)[1]
-
-
-def _ordered_session(cands, chosen: list[int], budget_s: float, objective: str) -> session_plan.Session:
-    """The chosen trials grouped by condition (fewest lock and strap changes), in the paper's order."""
+def _ordered_session(cands, chosen: list[int], budget_s: float,
+                     objective: str) -> tuple[session_plan.Session, list[int]]:
+    """The chosen trials grouped by condition (fewest lock and strap changes), in the paper's order,
+    and their candidate indices in that order."""
     conds = list(blocks.CONDITIONS)
-    picked = sorted((cands[i] for i in chosen), key=lambda t: (conds.index(t.id.split("-")[0]), t.id))
-    trials = tuple(dataclasses.replace(t, id=f"S{k + 1:02d}-{t.id}") for k, t in enumerate(picked))
+    order = sorted(chosen, key=lambda i: (conds.index(cands[i].id.split("-")[0]), cands[i].id))
+    trials = tuple(dataclasses.replace(cands[i], id=f"S{k + 1:02d}-{cands[i].id}") for k, i in enumerate(order))
     changes = sum(1 for a, b in zip(trials, trials[1:]) if (a.locked, a.strapped) != (b.locked, b.strapped))
     return session_plan.Session(
         trials, name=f"designed session ({objective}-optimal, {budget_s:g} s budget)",
         description=f"{len(trials)} trials, {sum(t.duration_s for t in trials):.1f} s of movement, "
-                    f"{changes} change(s) of locks or straps between trials")
+                    f"{changes} change(s) of locks or straps between trials"), order
