@@ -99,22 +99,27 @@ def native_lane_program(sim: Simulator, layout: FitLayout, cfg: SimConfig):
     nothing compiles.
     """
     pre = residuals.trial_prelude(sim, layout)
+    lane_bytes = lambda trial: backend.lane_bytes(backend.pool_for(sim).template, np.shape(trial.q_ref)[0])
 
     def lanes(U, trials):
         U = np.asarray(U, float)
         n_l, n_t = U.shape[:2]
         per_trial = [jax.tree.map(lambda a, i=i: np.asarray(a[i]), trials) for i in range(n_t)]
-        xs, ps, refs = [], [], []
-        for lane in range(n_l):
-            for i, trial in enumerate(per_trial):
-                x, p = pre.physical(U[lane, i], trial, np)
+        jobs = [(lane, i) for lane in range(n_l) for i in range(n_t)]
+        out = []
+        # In batches of bounded memory (backend.LANE_BATCH_BYTES): the references and the rollout's
+        # states of a whole cohort Jacobian do not fit in memory at once.
+        for batch in backend.lane_batches([lane_bytes(per_trial[i]) for _, i in jobs]):
+            xs, ps, refs = [], [], []
+            for lane, i in (jobs[j] for j in batch):
+                x, p = pre.physical(U[lane, i], per_trial[i], np)
                 xs.append(x)
                 ps.append(p)
-                refs.append(residuals.drive_reference(trial, p, np))
-        trajs = backend.rollout_lanes(sim, ps, [t.cond for _ in range(n_l) for t in per_trial],
-                                      [q for q, _ in refs], [qd for _, qd in refs], cfg)
-        out = [pre.measurement_residual(x, per_trial[j % n_t], tr.time_s, tr.qpos, tr.torque_sensor_nm, np)
-               for j, (x, tr) in enumerate(zip(xs, trajs))]
+                refs.append(residuals.drive_reference(per_trial[i], p, np))
+            trajs = backend.rollout_lanes(sim, ps, [per_trial[jobs[j][1]].cond for j in batch],
+                                          [q for q, _ in refs], [qd for _, qd in refs], cfg)
+            out += [pre.measurement_residual(x, per_trial[jobs[j][1]], tr.time_s, tr.qpos, tr.torque_sensor_nm, np)
+                    for j, x, tr in zip(batch, xs, trajs)]
         return np.stack(out).reshape(n_l, n_t, -1)
 
     return lanes

@@ -100,6 +100,35 @@ def default_threads(lanes: int) -> int:
     return max(1, min(cores, lanes))
 
 
+# What one batch of native lanes may hold at once: mujoco.rollout returns the full state after every
+# physics step (54 numbers at the fit's 0.5 ms), so a cohort Jacobian of 1,836 lanes x 16,500 steps
+# asked for 20 GB in one call (measured: the bundled cohort under fit/default.toml, 2026-12-24).
+# Lanes run in batches of at most this many bytes of states, sensors and controls; only the log rows are kept.
+LANE_BATCH_BYTES = 1 << 30
+
+
+def lane_bytes(m: mujoco.MjModel, steps: int) -> int:
+    """Bytes one lane of ``steps`` physics steps holds while it runs: states, sensors, controls, references."""
+    from coexos_id.physics.native import engine
+    per_step = mujoco.mj_stateSize(m, engine.STATE_SPEC) + m.nsensordata + 2 * m.nu
+    return 8 * steps * per_step
+
+
+def lane_batches(sizes: Sequence[int], budget: int | None = None) -> list[list[int]]:
+    """Consecutive groups of lane indices whose ``sizes`` (bytes) sum to at most ``budget``
+    (default :data:`LANE_BATCH_BYTES`; a lane larger than the budget runs alone)."""
+    budget = LANE_BATCH_BYTES if budget is None else budget
+    out: list[list[int]] = []
+    used = budget + 1
+    for i, size in enumerate(sizes):
+        if used + size > budget:
+            out.append([])
+            used = 0
+        out[-1].append(i)
+        used += size
+    return out
+
+
 def rollout_lanes(sim: Simulator, ps: Sequence[Params], conds: Sequence[Condition], q_refs, qd_refs,
                   cfg: SimConfig, nthread: int | None = None) -> list[Trajectory]:
     """Native rollouts of many lanes (parameter set, condition, references) in one ``mujoco.rollout``.
@@ -143,8 +172,11 @@ def rollout_lanes_states(sim: Simulator, ps: Sequence[Params], conds: Sequence[C
     sl = engine.state_slices(models[0]) if n else {}
     trajs: list[Trajectory | None] = [None] * n
     zs: list[np.ndarray | None] = [None] * n
-    for length in sorted({q.shape[0] for q, _ in refs}):
-        lanes = [i for i in range(n) if refs[i][0].shape[0] == length]
+    same_length = [[i for i in range(n) if refs[i][0].shape[0] == length]
+                   for length in sorted({q.shape[0] for q, _ in refs})]
+    batches = [[group[j] for j in batch] for group in same_length
+               for batch in lane_batches([lane_bytes(models[0], refs[i][0].shape[0]) for i in group])]
+    for lanes in batches:
         z0 = _native_starts(sim, [models[i] for i in lanes], [refs[i][0][0] for i in lanes],
                             [z0s[i] for i in lanes], sl)
         ctrl = np.stack([engine.controls(*refs[i]) for i in lanes])
