@@ -19,6 +19,10 @@ from coexos_id.physics.backend import BACKENDS
 
 DEVICE_PREFIXES = ("sliders.", "drives.")
 PARTICIPANT_PREFIXES = ("tissue.", "shoulder.")
+# The participant's measured set-up: a lab measures these (tape, scale, the column's scale), so the
+# manifest holds them with measurement errors.  A recipe holds them fixed (and may consider them), or
+# fits them with their measurement error as the prior ([fit.measured]).
+SETUP_PREFIXES = ("geometry.", "arm.")
 # The drives' parameters that act between motor and output torque sensor: with the fit's drives
 # following the measured angles (``drive_feedforward``) they change no simulated channel, so they
 # are not in the default recipe and fitting them draws a warning; identifying them needs motor
@@ -52,7 +56,8 @@ class FitError(ValueError):
 
 
 def _consider_table(raw) -> tuple[tuple[str, float], ...]:
-    """``[fit.consider]``: parameter name = standard deviation -> ((name, sd), ...) sorted by name."""
+    """``[fit.consider]`` / ``[fit.measured]``: parameter name = standard deviation -> ((name, sd), ...)
+    sorted by name."""
     if not isinstance(raw, dict) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0
                                             for x in raw.values()):
         raise ValueError("must be a table of parameter name = standard deviation (SI, > 0), "
@@ -104,6 +109,10 @@ class FitConfig:
     # ((flat name, sd [SI]), ...): parameters held fixed whose uncertainty the intervals carry (consider
     # covariance; TOML table [fit.consider]; fit/README.md, "Considered parameters")
     consider_iterations: int = _field(8, min=1)   # Levenberg-Marquardt iterations of each considered refit
+    measured: tuple[tuple[str, float], ...] = _field((), parse=_consider_table)
+    # ((flat name, sd [SI]), ...) of the participant's measured set-up (geometry.*, arm.*) fitted per
+    # participant with a Gaussian prior at the manifest's value and the measurement's sd (TOML table
+    # [fit.measured]; errors in the set-up, fit/README.md, "Measured set-up")
     start_transient_s: float = _field(0.02, min=0.0)
     # samples of each trial's first seconds carry no weight: the simulation starts at rest with the drive
     # loop unloaded, a log need not (fit/README.md, "Drive friction")
@@ -125,8 +134,8 @@ class FitConfig:
         doc = fileio.read_toml(path, "fit config", FitError)
         outside = sorted(set(doc) - {"fit"})
         if outside:            # a misspelled table would otherwise leave the recipe at its defaults unnoticed
-            raise FitError(f"{path}: {outside} outside the [fit] table; a recipe holds [fit] and [fit.consider] "
-                           "only (fit/README.md)")
+            raise FitError(f"{path}: {outside} outside the [fit] table; a recipe holds [fit], [fit.consider] and "
+                           "[fit.measured] only (fit/README.md)")
         if "fit" not in doc:     # an empty or cut file would otherwise run the built-in defaults unnoticed
             raise FitError(f"{path}: no [fit] table; a recipe holds its settings in [fit] (fit/README.md; "
                            "fit/default.toml is an example)")

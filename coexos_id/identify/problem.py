@@ -22,6 +22,7 @@ from coexos_id.identify.config import (
     DRIVE_FRICTION_LEFT_OUT,
     DRIVE_PARAMETERS_BEHIND_SENSOR,
     PARTICIPANT_PREFIXES,
+    SETUP_PREFIXES,
     FitConfig,
     FitError,
     select_names,
@@ -303,6 +304,7 @@ def _layout(trials: list[RawTrial], cfg: FitConfig, participant_only: bool) -> r
     """The unknowns: the recipe's device (unless ``participant_only``) and participant names, the delays."""
     device_names = () if participant_only else select_names(cfg.device, DEVICE_PREFIXES, "device")
     part_names = select_names(cfg.participant, PARTICIPANT_PREFIXES, "participant")
+    part_names += tuple(n for n, _ in cfg.measured if n not in part_names)
     ids = [t.trial_id for t in trials]
     if len(set(ids)) != len(ids):
         raise FitError(f"trial ids must be unique, got {ids}")
@@ -341,6 +343,13 @@ def _check_recipe(cfg: FitConfig, layout: residuals.FitLayout, base: params.Para
                            "fit and cannot be considered")
         if not sd > 0:
             raise FitError(f"consider: {name}: the standard deviation must be > 0, got {sd}")
+    for name, sd in cfg.measured:
+        if not name.startswith(SETUP_PREFIXES) or name not in known:
+            raise FitError(f"measured: {name!r} is not a parameter of the participant's measured set-up; "
+                           f"[fit.measured] takes the names starting with {', '.join(SETUP_PREFIXES)} that "
+                           "`coexos-id params --list` lists")
+        if not sd > 0:
+            raise FitError(f"measured: {name}: the standard deviation must be > 0, got {sd}")
     if not 0.0 <= cfg.start_transient_s < 1.0:
         raise FitError(f"start_transient_s = {cfg.start_transient_s}: expected a few samples' worth, "
                        "0 <= start_transient_s < 1 s")
@@ -372,7 +381,8 @@ def _start_values(trials: list[RawTrial], layout: residuals.FitLayout, base: par
 def _gaussian_prior(names: list[str], x0: np.ndarray, prior_std: dict[str, float] | None,
                     cfg: FitConfig) -> residuals.GaussianPrior | None:
     """The prior around the start values: the cohort's spread per name (``prior_std``), else the recipe's
-    ``prior_relative_std`` of each value (of its typical scale where smaller); None without either."""
+    ``prior_relative_std`` of each value (of its typical scale where smaller); the measured set-up's
+    entries (``[fit.measured]``) at their measurement error whatever else holds; None without any."""
     mean, std = np.full(x0.size, np.nan), np.full(x0.size, np.nan)
     if prior_std:
         for j, n in enumerate(names):
@@ -383,4 +393,8 @@ def _gaussian_prior(names: list[str], x0: np.ndarray, prior_std: dict[str, float
             if n not in residuals.OFFSET_NAMES:
                 mean[j] = x0[j]
                 std[j] = cfg.prior_relative_std * max(abs(x0[j]), params.specs_of([n])[0].scale)
+    measured = dict(cfg.measured)           # the set-up: at the participant's measured value, its error
+    for j, n in enumerate(names):
+        if n in measured:
+            mean[j], std[j] = x0[j], measured[n]
     return residuals.GaussianPrior(mean, std) if np.isfinite(mean).any() else None

@@ -1,0 +1,121 @@
+"""The bundled cohort fitted with ``fit/default.toml`` to convergence (issue 20).
+
+Device and every participant fitted at once (141 unknowns, 18 trials), the torque offsets and
+draw-wire gains profiled.  Printed and written (``--json``): the iterations and why the fit stopped,
+the residual RMS per channel against the sensors' noise levels (``experiments/sensors.py``), the
+chi-square check, and every fitted value against the generator's truth (``datasets/bundled/truth.json``)
+with whether its 95 % interval holds it.  ``--resume`` continues the first stage from the checkpoint
+in ``--out`` (a fit longer than one sitting).
+
+    .venv/bin/python benchmarks/cohort_fit/run.py --out /tmp/cohort --json benchmarks/cohort_fit/results.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+DATASET = ROOT / "datasets" / "bundled" / "dataset"
+TRUTH = ROOT / "datasets" / "bundled" / "truth.json"
+RECIPE = ROOT / "fit" / "default.toml"
+GOAL_RMS = 0.20          # issue 20: residual RMS within 20 % of the sensors' noise levels
+
+
+def machine() -> str:
+    model = platform.machine()
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            model = line.split(":", 1)[1].strip()
+            break
+    return f"{model}, {len(os.sched_getaffinity(0))} cores, load {os.getloadavg()[0]:.2f}"
+
+
+def truth_by_label(labels: list[str]) -> dict[str, float]:
+    """The generator's value of every fitted label (``device/NAME``, ``PID/NAME``) that it has."""
+    doc = json.loads(TRUTH.read_text())
+    dev = {n: e["value"] for n, e in doc["device"]["parameters"].items()}
+    out = {}
+    for lab in labels:
+        owner, name = lab.split("/", 1)
+        table = dev if owner == "device" else {n: e["value"] for n, e in
+                                               doc["participants"].get(owner, {}).get("parameters", {}).items()}
+        if name in table:
+            out[lab] = table[name]
+    return out
+
+
+def summarise(result, noise: dict[str, float]) -> dict:
+    labels = result.layout.labels()
+    truth = truth_by_label(labels)
+    lo, hi = result.ci95
+    rows = []
+    for j, lab in enumerate(labels):
+        if lab in truth:
+            t = truth[lab]
+            rows.append({"label": lab, "fitted": float(result.x[j]), "truth": t,
+                         "ci95": [float(lo[j]), float(hi[j])], "covered": bool(lo[j] <= t <= hi[j]),
+                         "error_rel": float((result.x[j] - t) / t) if t else None})
+    rms = result.residual_rms
+    ratio = {k: v / noise["d_mm" if k.startswith("d") else "T_nm"] for k, v in rms.items()}
+    return {"iterations": result.iterations, "converged": result.converged, "wall_time_s": result.wall_time_s,
+            "cost_history": result.cost_history, "residual_rms": rms, "rms_over_noise": ratio,
+            "chi_square": result.chi_square, "uncertainty_stages": {
+                k: result.uncertainty.get(k) for k in ("first_stage_iterations", "reweighted_noise")},
+            "parameters": rows}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True, help="the fit's working folder (checkpoint.json)")
+    ap.add_argument("--json", type=Path, default=None, help="write the summary here")
+    ap.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    ap.add_argument("--max-iterations", type=int, default=None)
+    args = ap.parse_args(argv)
+    from coexos_id import jaxsetup
+    from coexos_id.identify.config import FitConfig
+    cfg = FitConfig.load(RECIPE)
+    if args.max_iterations is not None:
+        import dataclasses
+        cfg = dataclasses.replace(cfg, max_iterations=args.max_iterations)
+    jaxsetup.configure(x64=cfg.x64)
+    import logging
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
+    from coexos_id.data import datasets
+    from coexos_id.experiments.sensors import SensorModel
+    from coexos_id.identify import problem
+    from coexos_id.identify.run import run_fit
+    sensors = SensorModel()
+    noise = {"d_mm": sensors.draw_wire.noise_sd_m * 1e3, "T_nm": sensors.torque.noise_sd_nm}
+    trials = problem.raw_trials_from_dataset(datasets.load(DATASET))
+    args.out.mkdir(parents=True, exist_ok=True)
+    print(f"machine: {machine()}; {len(trials)} trials; recipe {RECIPE.relative_to(ROOT)}", flush=True)
+    t0 = time.perf_counter()
+    result = run_fit(trials, cfg, checkpoint=args.out / "checkpoint.json", resume=args.resume, progress=False)
+    doc = summarise(result, noise)
+    doc.update(machine=machine(), elapsed_s=time.perf_counter() - t0, noise_levels=noise,
+               recipe=str(RECIPE.relative_to(ROOT)), resumed=args.resume)
+    rows = doc["parameters"]
+    print(f"{result.iterations} iterations, {'converged' if result.converged else 'iteration limit'}, "
+          f"{doc['elapsed_s']:.0f} s")
+    for k, v in doc["residual_rms"].items():
+        goal = "ok" if abs(doc["rms_over_noise"][k] - 1) <= GOAL_RMS else "OFF"
+        print(f"  {k:6s} {v:8.4f}  ({doc['rms_over_noise'][k]:.2f} x noise, {goal})")
+    print(f"chi-square: {result.chi_square.get('verdict')}")
+    print(f"covered: {sum(r['covered'] for r in rows)} / {len(rows)}")
+    for r in rows:
+        print(f"  {r['label']:52s} {r['fitted']:10.4g} [{r['ci95'][0]:10.4g}, {r['ci95'][1]:10.4g}] "
+              f"truth {r['truth']:10.4g} {'' if r['covered'] else 'MISS'}")
+    if args.json:
+        args.json.write_text(json.dumps(doc, indent=1, allow_nan=False, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
