@@ -94,3 +94,22 @@ def test_the_recipe_table_is_read_and_checked(tmp_path, shifted_setup, fit_sim):
     both = dataclasses.replace(cfg, measured=(("geometry.d0_m", 0.002),), consider=(("geometry.d0_m", 0.002),))
     with pytest.raises(FitError, match="consider: geometry.d0_m is fitted"):
         problem.build_problem(trials, both, sim=fit_sim)
+
+
+@pytest.mark.parametrize("recipe, prior", [("default.toml", None), ("new_patient.toml", "bench_calibration.json"),
+                                           ("demo.toml", "bench_calibration.json")])
+def test_every_recipe_sets_up_on_the_bundled_dataset(recipe, prior, capsys):
+    """``fit --check`` of each recipe under fit/ on the bundled cohort: read, checked, set up, nothing run;
+    the cohort recipe fits each participant's measured set-up."""
+    from coexos_id.cli import main as cli
+    from coexos_id.demo import BUNDLED, ROOT
+    argv = ["fit", str(BUNDLED), "--config", str(ROOT / "fit" / recipe), "--check"]
+    if prior:
+        argv += ["--prior", str(BUNDLED.parent / prior)]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "nothing was run" in out
+    if recipe == "default.toml":
+        cfg = FitConfig.load(ROOT / "fit" / recipe)
+        assert cfg.measured and all(f"  {n}\n" in out for n, _ in cfg.measured)
+        assert cfg.estimate_displacement_noise and cfg.estimate_torque_noise     # from the residuals
