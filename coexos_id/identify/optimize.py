@@ -30,10 +30,16 @@ LAMBDA_UP, LAMBDA_DOWN, LAMBDA_MIN = 4.0, 3.0, 1e-9
 
 def lm_step(J: np.ndarray, r: np.ndarray, lam: float) -> np.ndarray:
     """Levenberg-Marquardt step with Marquardt's diagonal scaling: (J^T J + lam diag(J^T J)) du = -J^T r."""
-    JtJ = J.T @ J
-    g = J.T @ r
+    return lm_solve(J.T @ J, J.T @ r, lam)
+
+
+def lm_solve(JtJ: np.ndarray, g: np.ndarray, lam: float, mu: float = 0.0, mask: np.ndarray | None = None) -> np.ndarray:
+    """:func:`lm_step` from the normal equations ``J^T J``, ``g = J^T r``; ``mu`` adds Levenberg's identity
+    damping ``mu I`` (on the entries of ``mask``) to Marquardt's ``lam diag(J^T J)`` (the trust region's)."""
     d = np.maximum(np.diag(JtJ), 1e-12 * max(np.max(np.diag(JtJ)), 1e-300))
     A = JtJ + lam * np.diag(d)
+    if mu > 0:
+        A = A + mu * np.diag(np.ones(len(g)) if mask is None else mask)
     try:
         return -np.linalg.solve(A, g)
     except np.linalg.LinAlgError:
@@ -54,12 +60,12 @@ class LMOptions:
     Each iteration tries ``lm_step(J, r, lam)``, raising lambda x4 until the cost falls (``tries``
     times at most, and only while the linear model of the step predicts a fall of at least
     ``tolerance`` of the cost; a step within 1 % of the one just refused is not evaluated again), and
-    lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0
-    scales a step down so that its largest entry among the first ``clipped`` (None: all) is at most
-    that (a trust region in unconstrained units).  Stops when the undamped Gauss-Newton step
-    predicts a fall below ``tolerance`` of the cost (:func:`predicted_fall`), no step lowers the cost,
-    the relative fall of an accepted step is below ``tolerance``, its largest entry is below
-    ``step_tolerance``, or after ``iterations``.
+    lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0 is a trust region in
+    unconstrained units: a step whose largest entry among the first ``clipped`` (None: all) exceeds it
+    is damped until it does not (``trusted_step``), and scaled down if it still does.  Stops when the
+    undamped Gauss-Newton step predicts a fall below ``tolerance`` of the cost (:func:`predicted_fall`),
+    no step lowers the cost, the relative fall of an accepted step is below ``tolerance``, its largest
+    entry is below ``step_tolerance``, or after ``iterations``.
     """
     iterations: int
     lambda0: float = 1e-2
@@ -70,8 +76,39 @@ class LMOptions:
     step_tolerance: float = 1e-8
 
     def clip(self, du: np.ndarray) -> np.ndarray:
-        big = np.max(np.abs(du[:self.clipped])) if self.max_step > 0 else 0.0
+        big = self.largest(du)
         return du * (self.max_step / big) if big > self.max_step else du
+
+    def largest(self, du: np.ndarray) -> float:
+        return float(np.max(np.abs(du[:self.clipped]))) if self.max_step > 0 else 0.0
+
+    def trusted_step(self, JtJ: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray:
+        """The Levenberg-Marquardt step, damped into the trust region where it leaves it.
+
+        Where the step's largest entry exceeds ``max_step``, identity damping ``mu I`` is added (``mu``
+        x4 from 1e-9 of the largest curvature, then bisected; linear algebra only, no rollout) until it does not: in
+        unconstrained units, where the trust region is a box, that shortens the weak directions first
+        and keeps the well-determined ones.  Scaling the whole step down instead lets the weakest
+        direction lead it: on the bundled cohort's 165 unknowns the forearm's rotational damping took
+        the whole 0.5 while the median unknown moved 0.008, and the cost fell 1-2 % an iteration as
+        lambda went to 1e-9 (fit/README.md, "Measured set-up").  ``clip`` stays as the backstop.
+        """
+        du = lm_solve(JtJ, g, lam)
+        if self.max_step <= 0 or self.largest(du) <= self.max_step:
+            return du
+        mask = np.zeros(len(g))
+        mask[:self.clipped] = 1.0
+        inside = lambda m: self.largest(lm_solve(JtJ, g, lam, m, mask)) <= self.max_step
+        hi = 1e-9 * max(float(np.max(np.diag(JtJ))), 1e-300)
+        for _ in range(60):
+            if inside(hi):
+                break
+            hi *= LAMBDA_UP
+        lo = hi / LAMBDA_UP
+        for _ in range(8):            # the smallest such mu to ~2 % (bisection in log mu)
+            mid = np.sqrt(lo * hi)
+            lo, hi = (lo, mid) if inside(mid) else (mid, hi)
+        return self.clip(lm_solve(JtJ, g, lam, hi, mask))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,8 +229,9 @@ def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, 
     """
     for attempt in range(2):
         refused = None
+        JtJ, g = st.J.T @ st.J, st.J.T @ st.r
         for _ in range(options.tries):
-            du = options.clip(lm_step(st.J, st.r, st.lam))
+            du = options.trusted_step(JtJ, g, st.lam)
             if cost - 0.5 * float(np.sum((st.r + st.J @ du) ** 2)) < options.tolerance * cost:
                 break       # even the linear model gains less than the tolerance: larger lambdas gain less
             if refused is not None and np.max(np.abs(du - refused)) < 1e-2 * np.max(np.abs(refused)):
