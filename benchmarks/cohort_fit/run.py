@@ -38,12 +38,12 @@ def machine() -> str:
 
 
 def truth_by_label(labels: list[str]) -> dict[str, float]:
-    """The generator's value of every fitted label (``device/NAME``, ``PID/NAME``) that it has."""
+    """The generator's value of every fitted label (``NAME`` of the device, ``PID/NAME``) that it has."""
     doc = json.loads(TRUTH.read_text())
     dev = {n: e["value"] for n, e in doc["device"]["parameters"].items()}
     out = {}
-    for lab in labels:
-        owner, name = lab.split("/", 1)
+    for lab in labels:                      # device entries are bare names, the rest OWNER/NAME
+        owner, name = lab.split("/", 1) if "/" in lab else ("device", lab)
         table = dev if owner == "device" else {n: e["value"] for n, e in
                                                doc["participants"].get(owner, {}).get("parameters", {}).items()}
         if name in table:
