@@ -14,27 +14,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from machine_info import describe  # noqa: E402
 DATASET = ROOT / "datasets" / "bundled" / "dataset"
 TRUTH = ROOT / "datasets" / "bundled" / "truth.json"
 RECIPE = ROOT / "fit" / "default.toml"
 GOAL_RMS = 0.20          # issue 20: residual RMS within 20 % of the sensors' noise levels
-
-
-def machine() -> str:
-    model = platform.machine()
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            model = line.split(":", 1)[1].strip()
-            break
-    return f"{model}, {len(os.sched_getaffinity(0))} cores, load {os.getloadavg()[0]:.2f}"
 
 
 def truth_by_label(labels: list[str]) -> dict[str, float]:
@@ -95,11 +86,11 @@ def main(argv=None) -> int:
     noise = {"d_mm": sensors.draw_wire.noise_sd_m * 1e3, "T_nm": sensors.torque.noise_sd_nm}
     trials = problem.raw_trials_from_dataset(datasets.load(DATASET))
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"machine: {machine()}; {len(trials)} trials; recipe {RECIPE.relative_to(ROOT)}", flush=True)
+    print(f"machine: {describe()}; {len(trials)} trials; recipe {RECIPE.relative_to(ROOT)}", flush=True)
     t0 = time.perf_counter()
     result = run_fit(trials, cfg, checkpoint=args.out / "checkpoint.json", resume=args.resume, progress=False)
     doc = summarise(result, noise)
-    doc.update(machine=machine(), elapsed_s=time.perf_counter() - t0, noise_levels=noise,
+    doc.update(machine=describe(), elapsed_s=time.perf_counter() - t0, noise_levels=noise,
                recipe=str(RECIPE.relative_to(ROOT)), resumed=args.resume)
     rows = doc["parameters"]
     print(f"{result.iterations} iterations, {'converged' if result.converged else 'iteration limit'}, "

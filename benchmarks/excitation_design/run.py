@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -28,17 +26,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from machine_info import describe  # noqa: E402
 RECIPE = Path(__file__).with_name("recipe.toml")
 GOALS = {"worst_ratio": 3.0, "mean_ratio": 2.0, "coverage": 0.90}
-
-
-def machine() -> str:
-    model = platform.machine()
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            model = line.split(":", 1)[1].strip()
-            break
-    return f"{model}, {os.cpu_count()} logical cores, load {os.getloadavg()[0]:.2f}"
 
 
 def simulate_trials(session, truth, sim, rng):
@@ -111,7 +102,7 @@ def main(argv=None) -> int:
     cfg = FitConfig.load(RECIPE)
     names = select_names(cfg.participant, PARTICIPANT_PREFIXES, "participant")
     prior, prior_std = dprior.population_prior(names)
-    print(f"machine: {machine()}")
+    print(f"machine: {describe()}")
     t0 = time.perf_counter()
     if args.session:
         designed = session_plan.load_session(args.session)
@@ -146,7 +137,7 @@ def main(argv=None) -> int:
         row["worst_ratio"], row["mean_ratio"] = float(wp.max() / wd.max()), float(wp.mean() / wd.mean())
         rows.append(row)
         if args.json:                       # after every seed: a run cut short keeps what it measured
-            args.json.write_text(json.dumps({"machine": machine(), "rows": rows, "names": list(names),
+            args.json.write_text(json.dumps({"machine": describe(), "rows": rows, "names": list(names),
                                              "session": session_plan.session_document(designed)}, indent=1))
         print(f"seed {seed}: worst width designed {wd.max():.3f} paper {wp.max():.3f} (x{row['worst_ratio']:.2f}); "
               f"mean {wd.mean():.3f} vs {wp.mean():.3f} (x{row['mean_ratio']:.2f}); covered "
@@ -157,9 +148,9 @@ def main(argv=None) -> int:
         return 0
     summary = _summary(rows, names, checks)
     print(json.dumps(summary, indent=1))
-    print(f"total {time.perf_counter() - t0:.0f} s; machine now: {machine()}")
+    print(f"total {time.perf_counter() - t0:.0f} s; machine now: {describe()}")
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine(), "rows": rows, "summary": summary,
+        args.json.write_text(json.dumps({"machine": describe(), "rows": rows, "summary": summary,
                                          "names": list(names), "session": session_plan.session_document(designed)},
                                         indent=1))
     return 0
