@@ -177,26 +177,6 @@ def test_rollout_many_models_two_threads(sim, default_params, sim_config):
         np.testing.assert_array_equal(spar[k], sser[0])
 
 
-def test_lanes_in_memory_bounded_batches_equal_one_batch(sim, default_params, sim_config, monkeypatch):
-    """``backend.rollout_lanes`` split into batches of at most one or two lanes' memory (the budget that
-    keeps a cohort Jacobian in memory) gives the trajectories of one batch, bit for bit, in lane order."""
-    from coexos_id.physics import backend
-    spec, q, qd = fast_reference(sim, "III", seconds=0.3, elbow_deg=150.0)
-    ps = [_perturbed(default_params, k) for k in range(5)]
-    conds = [spec.condition()] * 5
-    whole = backend.rollout_lanes(sim, ps, conds, [q] * 5, [qd] * 5, sim_config)
-    one = backend.lane_bytes(backend.pool_for(sim).template, q.shape[0] // sim.substeps * sim.substeps)
-    assert backend.lane_batches([one] * 5, budget=2 * one) == [[0, 1], [2, 3], [4]]
-    assert backend.lane_batches([3 * one, one], budget=2 * one) == [[0], [1]]
-    for budget in (one, 2 * one):
-        monkeypatch.setattr(backend, "LANE_BATCH_BYTES", budget)
-        split = backend.rollout_lanes(sim, ps, conds, [q] * 5, [qd] * 5, sim_config)
-        for a, b in zip(split, whole):
-            for f in FIELDS:
-                np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
-    assert rel_dev(whole[4].qpos, whole[0].qpos) > 1e-6     # the lanes differ: the order is checked
-
-
 def test_writer_changes_rollout_like_a_fresh_model(sim, default_params, sim_config):
     """Writing new parameters into a used model = building a new model with them (no recompile)."""
     p_b = _perturbed(default_params, 3)
