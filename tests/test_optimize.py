@@ -1,4 +1,4 @@
-"""The Levenberg-Marquardt step's trust region (``optimize.LMOptions.trusted_step``)."""
+"""The Levenberg-Marquardt step's trust region (``optimize.LMOptions.trusted_step``) and its pattern moves."""
 
 import numpy as np
 
@@ -34,3 +34,45 @@ def test_only_the_clipped_entries_are_damped():
     du = opts.trusted_step(J.T @ J, J.T @ r, 1e-9)
     assert np.max(np.abs(du[:2])) <= 0.5 + 1e-12
     assert abs(du[2]) > 100                                      # the state entry keeps its Gauss-Newton step
+
+
+def _count_jacobians(residual, jacobian, u0, pattern_moves, max_step):
+    calls = {"J": 0}
+
+    def evaluate(u, with_jacobian):
+        calls["J"] += bool(with_jacobian)
+        return residual(u), (jacobian(u) if with_jacobian else None), None
+    r, J, _ = evaluate(u0, True)
+    st = optimize.levenberg_marquardt(evaluate, u0, r, J, None, optimize.LMOptions(
+        500, max_step=max_step, tolerance=1e-12, pattern_moves=pattern_moves))
+    return st, calls["J"]
+
+
+def test_pattern_moves_cross_a_valley_that_the_trust_region_crawls_along():
+    """A narrow straight valley (curvature 2,500 across it, 1 along it) to u = (20, 20) from 0, with a
+    0.5 trust region: the damped steps crawl 0.5 an iteration (44 Jacobians); pattern moves along every
+    two steps' sum double along the valley.  Rosenbrock's curved valley with a 0.1 box: fewer too.
+    Both end at the same optimum."""
+    valley = (lambda u: np.array([u[0] - 20.0, 50.0 * (u[1] - u[0])]),
+              lambda u: np.array([[1.0, 0.0], [-50.0, 50.0]]), np.zeros(2), 0.5)
+    rosenbrock = (lambda u: np.array([10 * (u[1] - u[0] ** 2), 1 - u[0]]),
+                  lambda u: np.array([[-20 * u[0], 10.0], [-1.0, 0.0]]), np.array([-1.2, 1.0]), 0.1)
+    counts = {}
+    for name, (res, jac, u0, box), optimum in (("valley", valley, [20.0, 20.0]), ("rosenbrock", rosenbrock, [1.0, 1.0])):
+        plain, n_plain = _count_jacobians(res, jac, u0, 0, box)
+        moved, n_moved = _count_jacobians(res, jac, u0, 2, box)
+        np.testing.assert_allclose(plain.u, optimum, atol=1e-6)
+        np.testing.assert_allclose(moved.u, optimum, atol=1e-6)
+        assert moved.n_pattern > 0 and plain.n_pattern == 0
+        counts[name] = (n_moved, n_plain)
+    assert counts["valley"][0] * 3 < counts["valley"][1], counts         # 13 against 44
+    assert counts["rosenbrock"][0] < 0.7 * counts["rosenbrock"][1], counts   # 19 against 31
+
+
+def test_a_pattern_move_never_raises_the_cost():
+    """At the optimum no multiple of any direction lowers the cost: the point comes back unchanged."""
+    evaluate = lambda u, jacobian: (np.array([u[0] - 1.0, 3.0 * u[1]]), None, None)
+    u = np.array([1.0, 0.0])
+    r = evaluate(u, False)[0]
+    u_p, r_p, cost_p, t = optimize.pattern_move(evaluate, u, r, 0.0, np.array([0.3, -0.2]))
+    assert t == 0 and cost_p == 0.0 and np.array_equal(u_p, u)

@@ -117,6 +117,9 @@ class FitConfig:
     # samples of each trial's first seconds carry no weight: the simulation starts at rest with the drive
     # loop unloaded, a log need not (fit/README.md, "Drive friction")
     max_step: float = _field(0.5, min=0.0)       # largest LM step per unknown, unconstrained units (0: none)
+    pattern_moves: int = _field(0, min=0)
+    # k > 0: after every k accepted LM steps, a pattern move along their sum while the cost falls (residuals
+    # only; optimize.pattern_move); 0: none
     fd_step: float = _field(1e-2, min=0.0)       # central-difference step where the exact Jacobian explodes (0: never)
     jacobian_blowup: float = _field(1e3, gt=0.0)  # ... i.e. a column grows past this factor of its start value
     intervals: str = _field("hac", choices=INTERVALS)  # "hac": Newey-West sandwich; "gauss-newton": s^2 (J^T J)^-1

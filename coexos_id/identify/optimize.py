@@ -65,7 +65,8 @@ class LMOptions:
     is damped until it does not (``trusted_step``), and scaled down if it still does.  Stops when the
     undamped Gauss-Newton step predicts a fall below ``tolerance`` of the cost (:func:`predicted_fall`),
     no step lowers the cost, the relative fall of an accepted step is below ``tolerance``, its largest
-    entry is below ``step_tolerance``, or after ``iterations``.
+    entry is below ``step_tolerance``, or after ``iterations``.  ``pattern_moves`` = k > 0: after every
+    k accepted steps, a pattern move along their sum (:func:`pattern_move`; residuals only).
     """
     iterations: int
     lambda0: float = 1e-2
@@ -74,6 +75,7 @@ class LMOptions:
     clipped: int | None = None
     tries: int = 10
     step_tolerance: float = 1e-8
+    pattern_moves: int = 0
 
     def clip(self, du: np.ndarray) -> np.ndarray:
         big = self.largest(du)
@@ -151,6 +153,7 @@ class OptimizerState:
     converged: bool = False
     n_fd: int = 0
     stop: str = "iterations"
+    n_pattern: int = 0
 
 
 def cost_of(r: np.ndarray) -> float:
@@ -177,6 +180,7 @@ def levenberg_marquardt(evaluate, u: np.ndarray, r: np.ndarray, J: np.ndarray, a
                         [cost] if not history else list(history))
     sane = guard.check(J) if guard is not None else None
     use_fd = False
+    anchor, since = st.u, 0           # where the accepted steps of the next pattern move began
     for it in range(options.iterations):
         st.iterations = it + 1
         if guard is not None and (use_fd or not sane(st.J)):
@@ -204,9 +208,19 @@ def levenberg_marquardt(evaluate, u: np.ndarray, r: np.ndarray, J: np.ndarray, a
         if guard is not None:
             predicted = cost - 0.5 * float(np.sum((st.r + st.J @ du) ** 2))
             use_fd = (cost - cost_new) < 0.25 * predicted          # gain ratio below 1/4: a rough cost
-        rel = (cost - cost_new) / max(cost, 1e-300)
+        before = cost
         st.u, st.r, cost = st.u + du, r_new, cost_new
         st.lam = max(st.lam / LAMBDA_DOWN, LAMBDA_MIN)
+        since += 1
+        if options.pattern_moves and since >= options.pattern_moves:
+            u_p, r_p, cost_p, t = pattern_move(evaluate, st.u, st.r, cost, st.u - anchor)
+            if t > 0:
+                log.info("%siteration %d: a pattern move along the last %d steps (x%g) lowered the cost by %.4g",
+                         say, it + 1, since, t, cost - cost_p)
+                st.u, st.r, cost = u_p, r_p, cost_p
+                st.n_pattern += 1
+            anchor, since = st.u, 0
+        rel = (before - cost) / max(before, 1e-300)
         st.history.append(cost)
         small = np.max(np.abs(du)) < options.step_tolerance
         st.converged = bool(rel < options.tolerance or small)
@@ -219,6 +233,27 @@ def levenberg_marquardt(evaluate, u: np.ndarray, r: np.ndarray, J: np.ndarray, a
         if st.converged:
             break
     return st
+
+
+def pattern_move(evaluate, u: np.ndarray, r: np.ndarray, cost: float, d: np.ndarray, doublings: int = 6):
+    """Hooke and Jeeves' pattern move: ``u + t d`` for t = 1, 2, 4, ... while the cost falls ->
+    ``(u, r, cost, t)`` of the best point (``t = 0``: none lowered it; residuals only, no Jacobian).
+
+    ``d`` is the sum of the last accepted steps.  Where a cost is rough across a narrow curved valley the
+    damped steps stay short although the cost along their sum is smooth: on the bundled cohort
+    (``benchmarks/cohort_fit``) seven iterations lowered it by 11.6, and continuing along their sum x4,
+    for four rollouts, by 22.2 (fit/README.md, "The cohort fit").
+    """
+    best = (u, r, cost, 0.0)
+    t = 1.0
+    for _ in range(doublings):
+        r_t = evaluate(u + t * d, False)[0]
+        cost_t = cost_of(r_t)
+        if not cost_t < best[2]:
+            break
+        best = (u + t * d, r_t, cost_t, t)
+        t *= 2.0
+    return best
 
 
 def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, guard, where: str):
@@ -254,7 +289,7 @@ def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, 
 
 def fit_options(cfg, iterations: int) -> LMOptions:
     """The recipe's (``FitConfig``) settings of the loop, for ``iterations``."""
-    return LMOptions(iterations, cfg.lambda0, cfg.tolerance, cfg.max_step)
+    return LMOptions(iterations, cfg.lambda0, cfg.tolerance, cfg.max_step, pattern_moves=cfg.pattern_moves)
 
 
 def jacobian_guard(pb, cfg) -> JacobianGuard | None:

@@ -241,7 +241,8 @@ def covariance(pb: FitProblem, cfg: FitConfig, st: optimize.OptimizerState, J: n
                shooting_info: dict | None) -> tuple[np.ndarray, dict]:
     """Covariance of ``u`` as the recipe asks (``intervals``), and the record of how it was made."""
     cov_gn, s2 = uncertainty.covariance(J, st.r, pb.layout.size)
-    info = {"method": cfg.intervals, "residual_variance": s2, "jacobian": pb.jacobian_mode, "fd_jacobians": n_fd}
+    info = {"method": cfg.intervals, "residual_variance": s2, "jacobian": pb.jacobian_mode, "fd_jacobians": n_fd,
+            "pattern_moves": st.n_pattern}
     if shooting_info is not None:
         info["multiple_shooting"] = shooting_info
     if cfg.intervals != "hac":
