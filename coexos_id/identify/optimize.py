@@ -241,8 +241,8 @@ def pattern_move(evaluate, u: np.ndarray, r: np.ndarray, cost: float, d: np.ndar
 
     ``d`` is the sum of the last accepted steps.  Where a cost is rough across a narrow curved valley the
     damped steps stay short although the cost along their sum is smooth: on the bundled cohort
-    (``benchmarks/cohort_fit``) seven iterations lowered it by 11.6, and continuing along their sum x4,
-    for four rollouts, by 22.2 (fit/README.md, "The cohort fit").
+    (``benchmarks/cohort_fit``) seven iterations lowered it by 11.6, and four times their sum from the
+    same start by 22.2 (fit/README.md, "The cohort fit").
     """
     best = (u, r, cost, 0.0)
     t = 1.0
