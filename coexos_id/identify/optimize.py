@@ -183,11 +183,12 @@ def levenberg_marquardt(evaluate, u: np.ndarray, r: np.ndarray, J: np.ndarray, a
     anchor, since = st.u, 0           # where the accepted steps of the next pattern move began
     for it in range(options.iterations):
         st.iterations = it + 1
+        number = len(st.history)      # the iteration's number counted from the start of a resumed fit
         if guard is not None and (use_fd or not sane(st.J)):
             # Forward-mode tangents grow without bound where the stick-slip of a slider turns chaotic
             # (fit/README.md, "Uncertainty"): the exact derivative of that point is useless for a step,
             # and so is a linear model that predicted the last step badly.
-            log.info("%siteration %d: %s; using central differences (step %.3g)", say, it + 1,
+            log.info("%siteration %d: %s; using central differences (step %.3g)", say, number,
                      "the linear model predicted the last step badly" if use_fd and sane(st.J)
                      else "the exact Jacobian explodes (stick-slip)", guard.fd_step)
             st.J = guard.fd_jacobian(st.u)
@@ -199,7 +200,7 @@ def levenberg_marquardt(evaluate, u: np.ndarray, r: np.ndarray, J: np.ndarray, a
                      say, options.tolerance)
             st.converged, st.stop = True, "predicted"
             break
-        step = _damped_step(evaluate, st, cost, options, guard, f"{say}iteration {it + 1}")
+        step = _damped_step(evaluate, st, cost, options, guard, f"{say}iteration {number}")
         if step is None:
             log.info("%sno step lowers the cost any more (lambda %.3g): converged", say, st.lam)
             st.converged, st.stop = True, "no improvement"
@@ -216,7 +217,7 @@ def levenberg_marquardt(evaluate, u: np.ndarray, r: np.ndarray, J: np.ndarray, a
             u_p, r_p, cost_p, t = pattern_move(evaluate, st.u, st.r, cost, st.u - anchor)
             if t > 0:
                 log.info("%siteration %d: a pattern move along the last %d steps (x%g) lowered the cost by %.4g",
-                         say, it + 1, since, t, cost - cost_p)
+                         say, number, since, t, cost - cost_p)
                 st.u, st.r, cost = u_p, r_p, cost_p
                 st.n_pattern += 1
             anchor, since = st.u, 0
