@@ -58,7 +58,7 @@ def summarise(result, noise: dict[str, float]) -> dict:
     return {"iterations": result.iterations, "converged": result.converged, "wall_time_s": result.wall_time_s,
             "cost_history": result.cost_history, "residual_rms": rms, "rms_over_noise": ratio,
             "chi_square": result.chi_square, "uncertainty_stages": {
-                k: result.uncertainty.get(k) for k in ("first_stage_iterations", "reweighted_noise")},
+                k: result.uncertainty.get(k) for k in ("first_stage_iterations", "reweighted_noise", "pattern_moves")},
             "parameters": rows}
 
 
