@@ -1,0 +1,114 @@
+"""The cohort fit's point against the generator's truth: where the truth's extra chi^2 sits (issue 20).
+
+At a checkpoint of ``run.py`` (``--out DIR`` -> ``DIR/checkpoint.json``), with ``fit/default.toml`` on the
+bundled cohort, prints
+
+* Delta chi^2 = chi^2(truth) - chi^2(fit) by channel and trial, the truth being every parameter that
+  ``datasets/bundled/truth.json`` has and the trials' channel delays the generator's;
+* the fitted channel delays against the generator's;
+* the torque channels' chi^2 at the truth against a common shift of every trial's torque delay, with the
+  drives' feed-forward built from the measured torque as it is and advanced by ``--advance-ms``.
+
+An exact model with Gaussian noise gives Delta chi^2 of about the number of parameters compared, and the
+torque chi^2 smallest at the generator's delays (benchmarks/cohort_fit/README.md, session 15).
+
+    .venv/bin/python benchmarks/cohort_fit/at_truth.py --checkpoint /tmp/cohort/checkpoint.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT.parents[1]))
+sys.path.insert(0, str(ROOT))
+import run as bench  # noqa: E402
+
+SHIFTS_MS = (-2.0, -1.5, -1.0, -0.5, 0.0, 0.5)
+CHANNELS = ("d1", "d2", "d3", "T1", "T2", "T3", "T4", "T5")
+
+
+def truth_values(pb, labels: list[str]) -> np.ndarray:
+    """The fit's physical values with every parameter and channel delay that the generator has at its value."""
+    from coexos_id.identify.residuals import to_physical
+    doc = json.loads(bench.TRUTH.read_text())
+    truth = bench.truth_by_label(labels)
+    x = np.array(to_physical(pb.u0, pb.lo, pb.hi))
+    for j, lab in enumerate(labels):
+        if lab in truth:
+            x[j] = truth[lab]
+        elif "/offset." in lab:
+            trial, name = lab.split("/offset.")
+            x[j] = doc["trials"][trial]["delays_s"]["draw_wire" if name == "draw_wire_s" else "torque"]
+    return x
+
+
+def by_channel(r_t: np.ndarray, m: int) -> np.ndarray:
+    """Weighted residuals by trial (n, 8 m) -> (n, m, 8): d1-d3 then T1-T5."""
+    return np.concatenate([r_t[:, :3 * m].reshape(-1, m, 3), r_t[:, 3 * m:].reshape(-1, m, 5)], axis=2)
+
+
+def build(trials, cfg, u, advance_s: float = 0.0):
+    """The fit problem, its feed-forward built from the measured torque advanced by ``advance_s``."""
+    from coexos_id.identify import problem, residuals
+    basis = residuals.drive_feedforward_basis
+
+    def advanced(q, qd, qdd, torque_nm, armature, simcfg, dt):
+        t = np.arange(torque_nm.shape[0]) * dt
+        torque_nm = np.stack([np.interp(t + advance_s, t, torque_nm[:, k]) for k in range(torque_nm.shape[1])], 1)
+        return basis(q, qd, qdd, torque_nm, armature, simcfg, dt)
+    residuals.drive_feedforward_basis = advanced if advance_s else basis
+    try:
+        return problem.build_problem(trials, cfg, u_start=u)
+    finally:
+        residuals.drive_feedforward_basis = basis
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint.json of run.py")
+    ap.add_argument("--advance-ms", type=float, default=2.1, help="the feed-forward's torque advance to compare")
+    args = ap.parse_args(argv)
+    from coexos_id import jaxsetup
+    from coexos_id.identify.config import FitConfig
+    cfg = FitConfig.load(bench.RECIPE)
+    jaxsetup.configure(x64=cfg.x64)
+    from coexos_id.data import datasets
+    from coexos_id.identify import problem
+    from coexos_id.identify.residuals import to_physical, to_unconstrained
+    trials = problem.raw_trials_from_dataset(datasets.load(bench.DATASET))
+    u_fit = np.array(json.loads(args.checkpoint.read_text())["u"])
+    pb = build(trials, cfg, u_fit)
+    labels, m = pb.layout.labels(), int(pb.batch.t_meas.shape[1])
+    x_fit, x_true = np.array(to_physical(pb.u0, pb.lo, pb.hi)), truth_values(pb, labels)
+    F = by_channel(pb.evaluate(pb.u0)[2], m)
+    T = by_channel(pb.evaluate(np.array(to_unconstrained(x_true, pb.lo, pb.hi)))[2], m)
+    d = (T ** 2 - F ** 2).sum(axis=1)
+    print(f"Delta chi^2 (truth - fit): {d.sum():+.1f}; by channel:",
+          " ".join(f"{c} {v:+.1f}" for c, v in zip(CHANNELS, d.sum(axis=0))))
+    print(f"{'trial':22s}" + "".join(f"{c:>9s}" for c in CHANNELS))
+    for i, tr in enumerate(pb.trials):
+        print(f"{tr.trial_id:22s}" + "".join(f"{v:+9.1f}" for v in d[i]))
+    torque = [j for j, lab in enumerate(labels) if lab.endswith("offset.torque_s")]
+    gap = (x_fit[torque] - x_true[torque]) * 1e3
+    print(f"torque delays, fitted - generator's: mean {gap.mean():+.3f} ms, sd {gap.std():.3f}, "
+          f"range {gap.min():+.3f} .. {gap.max():+.3f}")
+    for advance in (0.0, args.advance_ms * 1e-3):
+        pa = build(trials, cfg, u_fit, advance) if advance else pb
+        chi = []
+        for shift in SHIFTS_MS:
+            x = x_true.copy()
+            x[torque] += shift * 1e-3
+            chi.append(float(np.sum(by_channel(pa.evaluate(np.array(to_unconstrained(x, pa.lo, pa.hi)))[2], m)[..., 3:] ** 2)))
+        print(f"feed-forward torque advanced {advance * 1e3:.1f} ms: torque chi^2 - its minimum at delay shifts "
+              + ", ".join(f"{s:+.1f} ms {c - min(chi):+.1f}" for s, c in zip(SHIFTS_MS, chi)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
