@@ -98,7 +98,8 @@ class ChannelTag(can.Listener):
 
 class LoggingBus(can.BusABC):
     """A python-can bus that hands every frame it sends to a callback (the bus log), stamped with
-    the send time.  Send errors propagate to the caller (they are faults, never swallowed).
+    the send time, just before it goes out.  Send errors propagate to the caller (they are faults, never
+    swallowed); the log then has an error frame after the frames that failed.
 
     ``on_sync``: called just before each SYNC frame goes out through :meth:`send` (the master's
     cycle, ``cycle.py``, when python-can's sender thread sends SYNC: before the drives can answer)."""
@@ -117,20 +118,34 @@ class LoggingBus(can.BusABC):
         if self.on_sync is not None and msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id:
             self.on_sync()
         with self._lock:
-            self.inner.send(msg, timeout)
-        self._log(msg)
+            self._log(msg)
+            self._sent_or_flagged([msg], lambda: self.inner.send(msg, timeout))
 
     def send_many(self, msgs: list[can.Message]) -> None:
         """Send frames in order, in one write where the inner bus can (``send_many``)."""
         many = getattr(self.inner, "send_many", None)
-        with self._lock:
+
+        def write():
             if many is not None:
                 many(msgs)
             else:
                 for msg in msgs:
                     self.inner.send(msg)
-        for msg in msgs:
-            self._log(msg)
+        with self._lock:
+            for msg in msgs:
+                self._log(msg)
+            self._sent_or_flagged(msgs, write)
+
+    def _sent_or_flagged(self, msgs: list[can.Message], write) -> None:
+        """``write()`` the frames, which are in the log already: logged before they go out, so that
+        no answer to them (a drive's TPDO to a SYNC, on a bus that delivers at once) reaches the log
+        first.  Where the write fails, an error frame follows them in the log and the error propagates."""
+        try:
+            write()
+        except can.CanError:
+            self._log(can.Message(arbitration_id=msgs[0].arbitration_id, is_extended_id=msgs[0].is_extended_id,
+                                  is_error_frame=True))
+            raise
 
     def _log(self, msg: can.Message) -> None:
         if self.on_sent is not None:
