@@ -118,8 +118,7 @@ class LoggingBus(can.BusABC):
         if self.on_sync is not None and msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id:
             self.on_sync()
         with self._lock:
-            self._log(msg)
-            self._sent_or_flagged([msg], lambda: self.inner.send(msg, timeout))
+            self._logged_then_sent([msg], lambda: self.inner.send(msg, timeout))
 
     def send_many(self, msgs: list[can.Message]) -> None:
         """Send frames in order, in one write where the inner bus can (``send_many``)."""
@@ -132,14 +131,14 @@ class LoggingBus(can.BusABC):
                 for msg in msgs:
                     self.inner.send(msg)
         with self._lock:
-            for msg in msgs:
-                self._log(msg)
-            self._sent_or_flagged(msgs, write)
+            self._logged_then_sent(msgs, write)
 
-    def _sent_or_flagged(self, msgs: list[can.Message], write) -> None:
-        """``write()`` the frames, which are in the log already: logged before they go out, so that
-        no answer to them (a drive's TPDO to a SYNC, on a bus that delivers at once) reaches the log
-        first.  Where the write fails, an error frame follows them in the log and the error propagates."""
+    def _logged_then_sent(self, msgs: list[can.Message], write) -> None:
+        """Log the frames, then ``write()`` them: logged before they go out, so that no answer to them
+        (a drive's TPDO to a SYNC, on a bus that delivers at once) reaches the log first.  Where the
+        write fails, an error frame follows them in the log and the error propagates."""
+        for msg in msgs:
+            self._log(msg)
         try:
             write()
         except can.CanError:
