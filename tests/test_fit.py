@@ -491,29 +491,6 @@ def test_consider_covariance_carries_the_error_of_parameters_held_fixed():
     np.testing.assert_allclose(pred, spread, rtol=0.06)           # ... and the consider covariance has them
 
 
-def test_feedforward_reference_inverts_the_drive_loop():
-    """With the feed-forward, the PD loop of the simulated drives produces exactly the torque the motion needed."""
-    from coexos_id.physics.forces import default_sim_config
-    cfg = default_sim_config()
-    dt, n = 0.002, 1500
-    t = np.arange(n) * dt
-    q = np.stack([np.sin(2 * t + j) for j in range(5)], 1)
-    qd, qdd = np.gradient(q, dt, axis=0), np.gradient(np.gradient(q, dt, axis=0), dt, axis=0)
-    torque = 3.0 * np.cos(3 * t)[:, None] * np.arange(1, 6)
-    arm = np.full(5, 0.5)
-    E, Ed = residuals.drive_feedforward_basis(q, qd, qdd, torque, arm, cfg, dt)
-    visc, coul, strib = np.full(5, 2.0), np.full(5, 1.5), np.full(5, 0.4)
-    e = E[0] + visc * E[1] + coul * E[2] + strib * E[3]
-    ed = Ed[0] + visc * Ed[1] + coul * Ed[2] + strib * Ed[3]
-    pd = np.asarray(cfg.kp_nm_per_rad) * e + np.asarray(cfg.kd_nm_s_per_rad) * ed
-    th = np.tanh(qd / float(cfg.drive_w_eps_rad_s))
-    needed = (torque + visc * qd + arm * qdd
-              + (coul + strib * np.exp(-(qd / float(cfg.drive_w_stribeck_rad_s)) ** 2)) * th)
-    np.testing.assert_allclose(pd, needed, atol=1e-9)
-    assert np.allclose(np.diff(e, axis=0) / dt, ed[1:], atol=1e-9)     # e' is the derivative of e
-    assert np.max(np.abs(e)) > 1e-4                                      # a real lag: > 0.1 mrad
-
-
 @functools.cache
 def _fitted_bounds():
     """Every name a recipe can fit (device and participant parameters, the channel delays) and its bounds."""

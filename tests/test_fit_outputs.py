@@ -20,7 +20,7 @@ from coexos_id import fileio
 from coexos_id.cli import main as cli
 from coexos_id.identify import report, results
 from coexos_id.identify.config import FitConfig, FitError
-from coexos_id.identify.problem import RawTrial
+from coexos_id.identify.prepare import RawTrial
 from coexos_id.identify.residuals import CHANNELS_D, CHANNELS_T, FitLayout
 from coexos_id.model import params
 

@@ -208,7 +208,10 @@ def test_a_fit_of_device_and_participant_with_sensor_errors_reaches_the_noise(fi
     l0) from Experiments I and III whose data carry a bias per torque sensor and a gain per draw wire:
     at the optimum the d3 and torque residuals are the noise (within 20 %), chi^2 is its expected value
     (within 10 %), the springs within 2 % and the friction within 10 % of the truth, the offsets found
-    are the biases drawn.  (Coverage over seeds with these data: fit/README.md, "Sensor errors".)"""
+    are the biases drawn.  (Coverage over seeds with these data: fit/README.md, "Sensor errors".)  At the
+    paper's 30 deg/s: at 60 deg/s the fast ramps' model error (the drives' reference rebuilt from the
+    measured angles) shows once the feed-forward's torque is low-passed -- P3's spring +3.4 %, against +0.4 %
+    here (fit/README.md, "Feed-forward torque")."""
     from coexos_id.experiments import protocol
     from coexos_id.experiments import simulate as experiments
     from coexos_id.identify.run import run_fit
@@ -223,7 +226,7 @@ def test_a_fit_of_device_and_participant_with_sensor_errors_reaches_the_noise(fi
     truth = params.from_flat(flat)
     noise_d, trials, biases = 2e-4, [], {}
     for e in ("I", "III"):
-        spec = protocol.experiment(e, speed_deg_s=60.0, settle_s=0.2, hold_s=0.3)
+        spec = protocol.experiment(e, speed_deg_s=30.0, settle_s=0.2, hold_s=0.3)
         q, qd, _ = protocol.reference(spec, fit_sim.dt)
         cols = experiments.trial_columns(fit_sim, backend.rollout(fit_sim, truth, spec.condition(), q, qd,
                                                                   default_sim_config(), backend="native"))

@@ -7,7 +7,7 @@ bundled cohort, prints
   ``datasets/bundled/truth.json`` has and the trials' channel delays the generator's;
 * the fitted channel delays against the generator's;
 * the torque channels' chi^2 at the truth against a common shift of every trial's torque delay, with the
-  drives' feed-forward built from the measured torque as it is and advanced by ``--advance-ms``.
+  recipe's feed-forward and with the feed-forward of sessions 1-15 (the torque as measured: lagging, noisy).
 
 An exact model with Gaussian noise gives Delta chi^2 of about the number of parameters compared, and the
 torque chi^2 smallest at the generator's delays (benchmarks/cohort_fit/README.md, session 15).
@@ -18,6 +18,7 @@ torque chi^2 smallest at the generator's delays (benchmarks/cohort_fit/README.md
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -53,26 +54,22 @@ def by_channel(r_t: np.ndarray, m: int) -> np.ndarray:
     return np.concatenate([r_t[:, :3 * m].reshape(-1, m, 3), r_t[:, 3 * m:].reshape(-1, m, 5)], axis=2)
 
 
-def build(trials, cfg, u, advance_s: float = 0.0):
-    """The fit problem, its feed-forward built from the measured torque advanced by ``advance_s``."""
-    from coexos_id.identify import problem, residuals
-    basis = residuals.drive_feedforward_basis
+VARIANTS = {"the recipe's feed-forward": {},
+            "feed-forward from the torque as measured (sessions 1-15)": {"feedforward_torque_delay": False,
+                                                                         "feedforward_torque_lowpass_hz": 0.0}}
 
-    def advanced(q, qd, qdd, torque_nm, armature, simcfg, dt):
-        t = np.arange(torque_nm.shape[0]) * dt
-        torque_nm = np.stack([np.interp(t + advance_s, t, torque_nm[:, k]) for k in range(torque_nm.shape[1])], 1)
-        return basis(q, qd, qdd, torque_nm, armature, simcfg, dt)
-    residuals.drive_feedforward_basis = advanced if advance_s else basis
-    try:
-        return problem.build_problem(trials, cfg, u_start=u)
-    finally:
-        residuals.drive_feedforward_basis = basis
+
+def build(trials, cfg, checkpoint: Path):
+    """The recipe's problem at the checkpoint (the labels it has; the rest at their start values)."""
+    from coexos_id.identify import problem
+    pb = problem.build_problem(trials, cfg)
+    return problem.build_problem(trials, cfg, u_start=bench.mapped_start(checkpoint, pb.layout.labels(), pb.u0)[0],
+                                 reuse=pb)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint.json of run.py")
-    ap.add_argument("--advance-ms", type=float, default=2.1, help="the feed-forward's torque advance to compare")
     args = ap.parse_args(argv)
     from coexos_id import jaxsetup
     from coexos_id.identify.config import FitConfig
@@ -82,13 +79,18 @@ def main(argv=None) -> int:
     from coexos_id.identify import problem
     from coexos_id.identify.residuals import to_physical, to_unconstrained
     trials = problem.raw_trials_from_dataset(datasets.load(bench.DATASET))
-    u_fit = np.array(json.loads(args.checkpoint.read_text())["u"])
-    pb = build(trials, cfg, u_fit)
+    pb = build(trials, cfg, args.checkpoint)
     labels, m = pb.layout.labels(), int(pb.batch.t_meas.shape[1])
     x_fit, x_true = np.array(to_physical(pb.u0, pb.lo, pb.hi)), truth_values(pb, labels)
     F = by_channel(pb.evaluate(pb.u0)[2], m)
     T = by_channel(pb.evaluate(np.array(to_unconstrained(x_true, pb.lo, pb.hi)))[2], m)
     d = (T ** 2 - F ** 2).sum(axis=1)
+    w = by_channel(np.concatenate([np.asarray(pb.batch.d_weight).reshape(len(pb.trials), -1),
+                                   np.asarray(pb.batch.t_weight).reshape(len(pb.trials), -1)], 1), m)
+    n = (w > 0).sum(axis=(0, 1))
+    print(f"chi^2 at the truth / its expected value (noise only, the recipe's noise levels): "
+          f"{(T ** 2).sum() / n.sum():.3f}; by channel:",
+          " ".join(f"{c} {v:.3f}" for c, v in zip(CHANNELS, (T ** 2).sum(axis=(0, 1)) / n)))
     print(f"Delta chi^2 (truth - fit): {d.sum():+.1f}; by channel:",
           " ".join(f"{c} {v:+.1f}" for c, v in zip(CHANNELS, d.sum(axis=0))))
     print(f"{'trial':22s}" + "".join(f"{c:>9s}" for c in CHANNELS))
@@ -98,14 +100,14 @@ def main(argv=None) -> int:
     gap = (x_fit[torque] - x_true[torque]) * 1e3
     print(f"torque delays, fitted - generator's: mean {gap.mean():+.3f} ms, sd {gap.std():.3f}, "
           f"range {gap.min():+.3f} .. {gap.max():+.3f}")
-    for advance in (0.0, args.advance_ms * 1e-3):
-        pa = build(trials, cfg, u_fit, advance) if advance else pb
+    for variant, keys in VARIANTS.items():
+        pa = build(trials, dataclasses.replace(cfg, **keys), args.checkpoint) if keys else pb
         chi = []
         for shift in SHIFTS_MS:
             x = x_true.copy()
             x[torque] += shift * 1e-3
             chi.append(float(np.sum(by_channel(pa.evaluate(np.array(to_unconstrained(x, pa.lo, pa.hi)))[2], m)[..., 3:] ** 2)))
-        print(f"feed-forward torque advanced {advance * 1e3:.1f} ms: torque chi^2 - its minimum at delay shifts "
+        print(f"{variant}: torque chi^2 {min(chi):.1f}; minus its minimum at delay shifts "
               + ", ".join(f"{s:+.1f} ms {c - min(chi):+.1f}" for s, c in zip(SHIFTS_MS, chi)))
     return 0
 

@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -62,12 +64,23 @@ def summarise(result, noise: dict[str, float]) -> dict:
             "parameters": rows}
 
 
+def mapped_start(checkpoint: Path, labels: list[str], u0: np.ndarray) -> tuple[np.ndarray, int]:
+    """A checkpoint of another recipe as start values of this problem: each label it has at its value, the
+    rest at the problem's start (``u0``); returns ``(u, labels taken)``."""
+    ck = json.loads(checkpoint.read_text())
+    old = dict(zip(ck["labels"], ck["u"]))
+    u = np.array([old.get(lab, v) for lab, v in zip(labels, u0)], float)
+    return u, sum(lab in old for lab in labels)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True, help="the fit's working folder (checkpoint.json)")
     ap.add_argument("--json", type=Path, default=None, help="write the summary here")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
     ap.add_argument("--max-iterations", type=int, default=None)
+    ap.add_argument("--start-from", type=Path, default=None,
+                    help="start from this checkpoint of another recipe (the labels both have)")
     args = ap.parse_args(argv)
     from coexos_id import jaxsetup
     from coexos_id.identify.config import FitConfig
@@ -88,7 +101,13 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     print(f"machine: {describe()}; {len(trials)} trials; recipe {RECIPE.relative_to(ROOT)}", flush=True)
     t0 = time.perf_counter()
-    result = run_fit(trials, cfg, checkpoint=args.out / "checkpoint.json", resume=args.resume, progress=False)
+    u_start = None
+    if args.start_from is not None and not args.resume:
+        pb = problem.build_problem(trials, cfg)
+        u_start, n = mapped_start(args.start_from, pb.layout.labels(), pb.u0)
+        print(f"start: {n} of {u_start.size} unknowns from {args.start_from}", flush=True)
+    result = run_fit(trials, cfg, checkpoint=args.out / "checkpoint.json", resume=args.resume, progress=False,
+                     u_start=u_start)
     doc = summarise(result, noise)
     doc.update(machine=describe(), elapsed_s=time.perf_counter() - t0, noise_levels=noise,
                recipe=str(RECIPE.relative_to(ROOT)), resumed=args.resume)

@@ -36,7 +36,7 @@ def simulate_trials(session, truth, sim, rng):
     """Every trial of ``session`` at ``truth``, logged at 100 Hz through the sensor models."""
     from coexos_id.data import trialio
     from coexos_id.experiments import protocol, sensors
-    from coexos_id.identify.problem import RawTrial
+    from coexos_id.identify.prepare import RawTrial
     from coexos_id.physics import backend
     from coexos_id.physics.forces import default_sim_config
     out = []

@@ -73,7 +73,7 @@ def simulate_trials(sim, truth: params.Params, seed: int = NOISE_SEED, seconds: 
     """
     from coexos_id.experiments import protocol
     from coexos_id.experiments import simulate as experiments
-    from coexos_id.identify.problem import RawTrial
+    from coexos_id.identify.prepare import RawTrial
     from coexos_id.physics import backend
     from coexos_id.physics.forces import default_sim_config
     specs = [protocol.experiment(e, speed_deg_s=60.0, settle_s=0.2, hold_s=0.3) for e in EXPERIMENTS]
@@ -189,10 +189,12 @@ def sysid_trials(pb, x0: np.ndarray) -> list[SysidTrial]:
 
     from coexos_id.identify import residuals
     sim, out = pb.sim, []
+    pre = residuals.trial_prelude(sim, pb.layout)
     for i, raw in enumerate(pb.trials):
         tr = jax.tree.map(lambda a, i=i: np.asarray(a[i]), pb.batch)
-        base = params.with_values(tr.base, pb.layout.trial_names(), x0[pb.layout.trial_columns(i)], np)
-        q, qd = residuals.drive_reference(tr, base, np)
+        x = x0[pb.layout.trial_columns(i)]
+        base = params.with_values(tr.base, pb.layout.trial_names(), x, np)
+        q, qd = pre.reference(x, base, tr, np)
         spec = sysid_spec(base, tr.cond, pb.sim_config, sim.dt, sim.side, sim.sex)
         z0 = engine.initial_state(spec.compile(), sim.initial_qpos(q[0], np))
         ctrl = engine.controls(q, qd)

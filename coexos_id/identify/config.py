@@ -105,6 +105,12 @@ class FitConfig:
     # CPU, vmap on a GPU)
     max_trial_s: float = _field(60.0, gt=0.0)
     drive_feedforward: bool = True       # drives follow the measured angles (tracking-error feed-forward)
+    feedforward_torque_delay: bool = True
+    # the feed-forward reads the measured torque advanced by the trial's fitted torque delay (first order:
+    # residuals.drive_feedforward_basis); false: as measured, lagging (fit/README.md, "Feed-forward torque")
+    feedforward_torque_lowpass_hz: float = _field(20.0, min=0.0)
+    # cutoff of the zero-phase low-pass of the torque the feed-forward reads: its noise is no torque a drive
+    # applied (0: none)
     consider: tuple[tuple[str, float], ...] = _field((), parse=_consider_table)
     # ((flat name, sd [SI]), ...): parameters held fixed whose uncertainty the intervals carry (consider
     # covariance; TOML table [fit.consider]; fit/README.md, "Considered parameters")

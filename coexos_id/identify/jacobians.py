@@ -115,7 +115,7 @@ def native_lane_program(sim: Simulator, layout: FitLayout, cfg: SimConfig):
                 x, p = pre.physical(U[lane, i], per_trial[i], np)
                 xs.append(x)
                 ps.append(p)
-                refs.append(residuals.drive_reference(per_trial[i], p, np))
+                refs.append(pre.reference(x, p, per_trial[i], np))
             trajs = backend.rollout_lanes(sim, ps, [per_trial[jobs[j][1]].cond for j in batch],
                                           [q for q, _ in refs], [qd for _, qd in refs], cfg)
             out += [pre.measurement_residual(x, per_trial[jobs[j][1]], tr.time_s, tr.qpos, tr.torque_sensor_nm, np)

@@ -13,9 +13,9 @@ import logging
 
 import jax
 import numpy as np
-from scipy.signal import savgol_filter
 
 from coexos_id.identify import jacobians, residuals
+from coexos_id.identify.prepare import RawTrial, pad_batch, prepare
 from coexos_id.identify.config import (
     COARSEST_RESOLVED_STEP_S,
     DEVICE_PREFIXES,
@@ -28,27 +28,10 @@ from coexos_id.identify.config import (
     select_names,
 )
 from coexos_id.model import params
-from coexos_id.physics.forces import Condition, SimConfig, default_sim_config
+from coexos_id.physics.forces import SimConfig, default_sim_config
 from coexos_id.physics.sim import Simulator
 
 log = logging.getLogger(__package__)        # "coexos_id.identify"
-
-
-@dataclasses.dataclass(frozen=True)
-class RawTrial:
-    """A trial as loaded from a dataset: columns (SI) and what the manifest says about it."""
-    trial_id: str
-    participant: str
-    columns: dict
-    lock: np.ndarray       # (6,)
-    strapped: np.ndarray   # (2,)
-    experiment: str = ""
-    base: params.Params | None = None            # the participant's fixed parameters (None: the fit's base)
-    delays_s: tuple[float, float] = (0.0, 0.0)   # importer's estimates (draw-wire, torque): start values
-
-    def fixed_params(self, base: params.Params) -> params.Params:
-        """The parameters the fit holds for this trial: ``base``'s device, the participant's own set-up."""
-        return base if self.base is None else params.Params(base.device, self.base.participant)
 
 
 def raw_trials_from_dataset(ds) -> list[RawTrial]:
@@ -69,94 +52,6 @@ def raw_trials_from_dataset(ds) -> list[RawTrial]:
         out.append(RawTrial(tr.info.id, tr.info.participant, cols, np.asarray(cond.lock), np.asarray(cond.strapped),
                             tr.info.experiment, bases[tr.info.participant], delays))
     return out
-
-
-def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Params,
-            feedforward: SimConfig | None = None, start_transient_s: float = 0.0,
-            torque_tare_nm: np.ndarray | None = None) -> tuple[residuals.TrialData, int]:
-    """Measured channels -> reference for the drives and weighted targets (NumPy, unpadded).
-
-    ``feedforward``: the fit's simulation settings; with it the drives' reference
-    carries the tracking-error feed-forward of ``residuals.drive_feedforward_basis`` so
-    that the simulated joints follow the measured angles instead of lagging them.
-    ``torque_tare_nm`` (5,): the torque sensors' offsets, taken out of the torque that the
-    feed-forward reads (a sensor's offset is not a torque the drive applied; fit/README.md, "Sensor errors").
-    Samples before ``start_transient_s`` get zero weight.  Returns ``(trial, simulation steps)``.
-    """
-    c = raw.columns
-    t = np.asarray(c["time_s"], float)
-    t = t - t[0]
-    if t[-1] > max_trial_s:
-        raise FitError(f"trial {raw.trial_id}: {t[-1]:.1f} s is longer than max_trial_s = {max_trial_s} s; "
-                       "cut it or raise the limit in the fit config")
-    angles = np.stack([c[f"angle_R{i}_rad"] for i in range(1, 6)], axis=1)
-    n_sim = int(np.floor(t[-1] / sim.dt)) + 1
-    n_sim -= n_sim % sim.substeps
-    t_sim = np.arange(n_sim) * sim.dt
-    q = np.stack([np.interp(t_sim, t, angles[:, j]) for j in range(5)], axis=1)
-    # The encoders are quantised: smooth before differentiating (window ~50 ms, cubic).
-    win = max(5, int(round(0.05 / sim.dt)) | 1)
-    q_raw = q
-    q = savgol_filter(q_raw, win, 3, axis=0, mode="interp")
-    qd = np.gradient(q, sim.dt, axis=0)
-    d = np.stack([c[k] for k in residuals.CHANNELS_D], axis=1)
-    tq = np.stack([c[k] for k in residuals.CHANNELS_T], axis=1)
-    fixed = raw.fixed_params(base)
-    ff_e = ff_ed = None
-    if feedforward is not None:
-        fixed = without_drive_friction(fixed)
-        qdd = savgol_filter(q_raw, win, 3, deriv=2, delta=sim.dt, axis=0, mode="interp")
-        tq_drive = tq if torque_tare_nm is None else tq - np.asarray(torque_tare_nm, float)[None, :]
-        tq_sim = np.stack([np.interp(t_sim, t, tq_drive[:, j]) for j in range(5)], axis=1)
-        ff_e, ff_ed = residuals.drive_feedforward_basis(q, qd, qdd, tq_sim,
-                                                        np.asarray(fixed.device.drives.armature_kg_m2),
-                                                        feedforward, sim.dt)
-    weight = (t >= start_transient_s).astype(float)[:, None]
-    return residuals.TrialData(Condition(np.asarray(raw.lock, float), np.asarray(raw.strapped, float)), q, qd, t,
-                               d, tq, np.ones_like(d) * weight, np.ones_like(tq) * weight,
-                               jax.tree.map(np.asarray, fixed), ff_e, ff_ed), n_sim
-
-
-def without_drive_friction(p: params.Params) -> params.Params:
-    """``p`` with the drives' gear friction (``DRIVE_FRICTION_LEFT_OUT``) at zero: the fit's simulated drives.
-
-    The torque sensors read the drive torque after the gear friction, so the links move with what the
-    sensors measure whatever the friction is; the feed-forward reconstructs the PD torque from that
-    measurement.  Taking the friction out of both, rather than computing it once at the measured and
-    once at the simulated velocity, leaves nothing for the two to disagree on.
-    """
-    dr = p.device.drives
-    zeros = np.zeros_like(np.asarray(dr.coulomb_nm, float))
-    drives = dataclasses.replace(dr, coulomb_nm=zeros, stribeck_nm=zeros)
-    return dataclasses.replace(p, device=dataclasses.replace(p.device, drives=drives))
-
-
-def pad_batch(trials: list[residuals.TrialData], n_sims: list[int], cfg: FitConfig) -> residuals.TrialData:
-    """Pad every trial to the longest one (padding carries zero weight), weight by the noise levels, stack."""
-    n = max(n_sims)
-    m = max(tr.t_meas.size for tr in trials)
-    out = []
-    for tr in trials:
-        ps, pm = n - tr.q_ref.shape[0], m - tr.t_meas.size
-        q = np.concatenate([tr.q_ref, np.repeat(tr.q_ref[-1:], ps, 0)])
-        qd = np.concatenate([tr.qd_ref, np.zeros((ps, 5))])
-        pad = lambda a: np.concatenate([a, np.zeros((pm,) + a.shape[1:])])
-        t_meas = np.concatenate([tr.t_meas, np.full(pm, tr.t_meas[-1])])
-        ff = {}
-        if tr.ff_e is not None:     # past the end: no tracking error (the reference holds still)
-            ff = {"ff_e": np.concatenate([tr.ff_e, np.zeros((4, ps, 5))], 1),
-                  "ff_ed": np.concatenate([tr.ff_ed, np.zeros((4, ps, 5))], 1)}
-        out.append(residuals.TrialData(tr.cond, q, qd, t_meas, pad(tr.d_meas), pad(tr.t2_meas),
-                                       pad(tr.d_weight) / cfg.displacement_noise_m,
-                                       pad(tr.t_weight) / cfg.torque_noise_nm, tr.base, **ff,
-                                       sensor_model=sensor_model(cfg)))
-    return jax.tree.map(lambda *x: np.stack(x), *out)
-
-
-def sensor_model(cfg: FitConfig) -> np.ndarray:
-    """``TrialData.sensor_model`` of a recipe: which sensor errors the residuals profile out."""
-    sd = cfg.draw_wire_gain_sd
-    return np.array([1.0 if cfg.torque_offsets else 0.0, 1.0 / sd ** 2 if sd > 0 else 0.0])
 
 
 @dataclasses.dataclass
@@ -261,7 +156,7 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params
     ``reuse``: a problem of the same trials and unknowns whose compiled functions, simulator and
     simulation settings serve here too (the weights are data, so a reweighted problem needs no new
     compile).  ``torque_tare_nm`` (n_trials, 5): each trial's torque-sensor offsets, out of the torque
-    the drives' feed-forward reads (``prepare``).
+    the drives' feed-forward reads (``prepare.prepare``).
     """
     if not trials:
         raise FitError("no trials to fit")
@@ -279,7 +174,8 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params
     _check_recipe(cfg, layout, base, sim)
     tares = [None] * len(trials) if torque_tare_nm is None else list(torque_tare_nm)
     prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.drive_feedforward else None,
-                        cfg.start_transient_s, tare) for t, tare in zip(trials, tares)]
+                        cfg.start_transient_s, tare, cfg.feedforward_torque_lowpass_hz,
+                        cfg.feedforward_torque_delay) for t, tare in zip(trials, tares)]
     batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
     engine = jacobians.fit_engine(cfg.backend, cfg.jacobian)
     try:

@@ -58,8 +58,8 @@ class TrialData:
     d_weight: jax.Array       # (M, 3) 1/sigma, 0 where absent or padded
     t_weight: jax.Array       # (M, 5)
     base: params.Params            # the trial's participant's fixed parameters (anthropometrics, set-up)
-    ff_e: jax.Array | None = None    # (4, T_sim, 5) drive feed-forward basis (see ``drive_feedforward_basis``)
-    ff_ed: jax.Array | None = None   # (4, T_sim, 5) its time derivative
+    ff_e: jax.Array | None = None    # (5, T_sim, 5) drive feed-forward basis (see ``drive_feedforward_basis``)
+    ff_ed: jax.Array | None = None   # (5, T_sim, 5) its time derivative
     sensor_model: jax.Array | None = None
     # (2,) which sensor errors are profiled (``sensor_errors``): [torque offsets (1) or not (0), precision
     # 1/sd^2 of the draw-wire gains' prior around 1 (0: gains not fitted)]; None: neither
@@ -153,7 +153,8 @@ def _interp(t_query, t_grid, values, xp=jnp):
     return values[i] * (1 - w) + values[i + 1] * w
 
 
-def drive_feedforward_basis(q, qd, qdd, torque_nm, armature_kg_m2, cfg: SimConfig, dt: float):
+def drive_feedforward_basis(q, qd, qdd, torque_nm, armature_kg_m2, cfg: SimConfig, dt: float,
+                            torque_rate_nm_s=None):
     """Tracking-error basis that makes the simulated drives follow the *measured* angles.
 
     The simulated drives are PD loops (``cfg.kp/kd``) on a reference.  Driven with
@@ -161,37 +162,46 @@ def drive_feedforward_basis(q, qd, qdd, torque_nm, armature_kg_m2, cfg: SimConfi
     tracking error ``e`` with ``kp e + kd e' = tau_pd`` (about 1 mrad on R2 for
     5 N*m): a deterministic model error that biased every identified parameter
     (fit/README.md, "Uncertainty").  The PD torque the real motion needed follows
-    from the measured output torque, the drive model and the measured motion,
+    from the output torque, the drive model and the measured motion,
     ``tau_pd = T + viscous w + armature a + (coulomb + stribeck exp(-(w/w_s)^2)) tanh(w/w_eps)``,
-    which is linear in the drive parameters: ``e = E0 + viscous E1 + coulomb E2 + stribeck E3``
+    which is linear in the drive parameters: ``e = E0 + viscous E1 + coulomb E2 + stribeck E3 + tau E4``
     with ``E_k`` the loop's response (implicit Euler, ``e(0) = 0``) to the basis signals.
+
+    ``E4`` is the response to the torque's rate ``torque_rate_nm_s``: a torque sensor that lags by
+    ``tau`` (``offset.torque_s``) reads at ``t`` the torque of ``t - tau``, so the torque the drive
+    applied at ``t`` is ``T(t + tau) ~ T(t) + tau T'(t)``.  Built from the lagging torque as it is, the
+    simulated torque lags too and the fitted torque delays come out short (1.3 ms of 2.1 ms on the
+    bundled cohort: fit/README.md, "Feed-forward torque").  Zero where ``torque_rate_nm_s`` is None.
     ``q, qd, qdd, torque_nm``: (T, 5) at the simulation step ``dt``; returns
-    ``(E (4, T, 5), E' (4, T, 5))`` (NumPy).  :func:`drive_reference` combines them.
+    ``(E (5, T, 5), E' (5, T, 5))`` (NumPy).  :func:`drive_reference` combines them.
     """
     kp = np.asarray(cfg.kp_nm_per_rad, float)
     kd = np.asarray(cfg.kd_nm_s_per_rad, float)
     w_eps, w_s = float(cfg.drive_w_eps_rad_s), float(cfg.drive_w_stribeck_rad_s)
     th = np.tanh(qd / w_eps)
-    x = np.stack([torque_nm + np.asarray(armature_kg_m2) * qdd, qd, th, np.exp(-((qd / w_s) ** 2)) * th])
+    rate = np.zeros_like(torque_nm) if torque_rate_nm_s is None else np.asarray(torque_rate_nm_s, float)
+    x = np.stack([torque_nm + np.asarray(armature_kg_m2) * qdd, qd, th, np.exp(-((qd / w_s) ** 2)) * th, rate])
     a = (kd / dt) / (kp + kd / dt)
     b = 1.0 / (kp + kd / dt)
     e = np.zeros_like(x)
     prev = np.zeros(x.shape[::2])
-    for k in range(x.shape[1]):           # (4, 5) per step: cheap next to one simulated step
+    for k in range(x.shape[1]):           # (5, 5) per step: cheap next to one simulated step
         prev = a * prev + b * x[:, k]
         e[:, k] = prev
     ed = (x - kp * e) / kd                 # exact for the loop: kp e + kd e' = x
     return e, ed
 
 
-def drive_reference(trial: TrialData, p: params.Params, xp=jnp):
+def drive_reference(trial: TrialData, p: params.Params, torque_delay_s=0.0, xp=jnp):
     """Reference of the simulated drives: measured angles plus the feed-forward tracking error.
 
-    Traceable with ``xp=jax.numpy``; ``xp=numpy`` for the native engine."""
+    ``torque_delay_s``: the trial's torque delay (``offset.torque_s``), the coefficient of the basis'
+    torque-rate term.  Traceable with ``xp=jax.numpy``; ``xp=numpy`` for the native engine."""
     if trial.ff_e is None:
         return trial.q_ref, trial.qd_ref
     dr = p.device.drives
-    coef = xp.stack([xp.ones_like(dr.coulomb_nm), dr.viscous_nm_s_per_rad, dr.coulomb_nm, dr.stribeck_nm])
+    one = xp.ones_like(dr.coulomb_nm)
+    coef = xp.stack([one, dr.viscous_nm_s_per_rad, dr.coulomb_nm, dr.stribeck_nm, one * torque_delay_s])
     return (trial.q_ref + xp.einsum("kj,ktj->tj", coef, trial.ff_e),
             trial.qd_ref + xp.einsum("kj,ktj->tj", coef, trial.ff_ed))
 
@@ -214,6 +224,10 @@ class TrialPrelude:
     def offsets(self, x):
         """(draw-wire delay, torque delay) [s] of a trial's physical values (0 where not fitted)."""
         return tuple(x[self.off_pos[n]] if n in self.off_pos else 0.0 for n in OFFSET_NAMES)
+
+    def reference(self, x, p: params.Params, trial: TrialData, xp=jnp):
+        """The drives' reference of a trial at its physical values ``x`` (:func:`drive_reference`)."""
+        return drive_reference(trial, p, self.offsets(x)[1], xp)
 
     def measurement_residual(self, x, trial: TrialData, time_s, qpos, torque_nm, xp=jnp):
         """Simulated minus measured readings of d1-d3 and T1-T5 at the measured (delayed) times, weighted:
@@ -271,7 +285,7 @@ def make_trial_residual(sim: Simulator, layout: FitLayout, cfg: SimConfig):
 
     def residual(u, trial: TrialData):
         x, p = pre.physical(u, trial)
-        q_ref, qd_ref = drive_reference(trial, p)
+        q_ref, qd_ref = pre.reference(x, p, trial)
         traj = sim.rollout(p, trial.cond, q_ref, qd_ref, cfg)
         return pre.measurement_residual(x, trial, traj.time_s, traj.qpos, traj.torque_sensor_nm)
 

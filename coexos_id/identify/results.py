@@ -23,7 +23,7 @@ import numpy as np
 
 from coexos_id import fileio
 from coexos_id.identify.config import FitConfig, FitError
-from coexos_id.identify.problem import RawTrial
+from coexos_id.identify.prepare import RawTrial
 from coexos_id.identify.residuals import OFFSET_NAMES, FitLayout, TrialData, unit_of
 from coexos_id.model import paramfile, params, units
 

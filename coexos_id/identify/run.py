@@ -30,7 +30,8 @@ import numpy as np
 from coexos_id import fileio
 from coexos_id.identify import optimize, shooting, uncertainty
 from coexos_id.identify.config import FitConfig, FitError
-from coexos_id.identify.problem import FitProblem, RawTrial, build_problem
+from coexos_id.identify.prepare import RawTrial
+from coexos_id.identify.problem import FitProblem, build_problem
 from coexos_id.identify.residuals import TrialData, dphys_du, to_physical
 from coexos_id.identify.results import FitResult, chi_square_check, residual_rms, sensor_error_table
 from coexos_id.model import params

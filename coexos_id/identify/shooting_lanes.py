@@ -68,7 +68,7 @@ def make_segment_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, se
 
     def references(u, trial):
         x, p = pre.physical(u, trial)
-        q_ref, qd_ref = residuals.drive_reference(trial, p)
+        q_ref, qd_ref = pre.reference(x, p, trial)
         dtype = sim.mx.opt.timestep.dtype
         z0 = sim.pack_state(sim.initial_qpos(q_ref[0].astype(dtype)), jnp.zeros(sim.mj.nv, dtype),
                             initial_tissue_state(dtype))
@@ -115,7 +115,7 @@ def native_segment_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, 
         for lane in range(n_l):
             for i, trial in enumerate(per_trial):
                 x, p = pre.physical(U[lane, i], trial, np)
-                qs, qds = seg.split(*residuals.drive_reference(trial, p, np), xp=np)
+                qs, qds = seg.split(*pre.reference(x, p, trial, np), xp=np)
                 out.append((x, p, trial, qs, qds))
         return out
 
