@@ -113,3 +113,21 @@ def test_every_recipe_sets_up_on_the_bundled_dataset(recipe, prior, capsys):
         cfg = FitConfig.load(ROOT / "fit" / recipe)
         assert cfg.measured and all(f"  {n}\n" in out for n, _ in cfg.measured)
         assert cfg.estimate_displacement_noise and cfg.estimate_torque_noise     # from the residuals
+
+
+def test_the_cohort_recipe_fits_or_measures_everything_the_population_varies():
+    """Every participant parameter that the cohort generator draws per person (``population.PARTICIPANT_SPREADS``)
+    is fitted by ``fit/default.toml`` or measured ([fit.measured]).  One that is held at its default is model
+    error: the girdle's damping (30 % spread) held at 200 N*s/m cost the bundled P02's truth d3 chi^2 1.6-1.9x
+    its noise in Experiments I-II, and the fit moved P4's spring 3.7 % to make up for it (fit/README.md,
+    "Feed-forward torque and the girdle's damping")."""
+    import fnmatch
+
+    from coexos_id.data import population
+    from coexos_id.demo import ROOT
+    cfg = FitConfig.load(ROOT / "fit" / "default.toml")
+    measured = dict(cfg.measured)
+    varied = [n for n in population.participant_names()
+              if population.spread_for(n, population.PARTICIPANT_SPREADS).kind != "fixed"]
+    held = [n for n in varied if n not in measured and not any(fnmatch.fnmatch(n, g) for g in cfg.participant)]
+    assert len(varied) > 30 and not held, held
