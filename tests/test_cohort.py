@@ -187,8 +187,9 @@ def test_sensor_models_in_the_files_match_the_recorded_truth(cohorts):
 def test_native_and_mjx_make_the_same_cohort(tmp_path):
     """Two participants x two trials: one native call of four lanes against MJX's loop; ideal sensors, so the
     files hold the simulated signals (resampled to 100 Hz).  Measured: 1e-12 of each column's scale."""
-    cfg = cohort.CohortConfig(participants=2, seed=5, sensors=sensors.SensorModel.ideal(),
+    cfg = cohort.CohortConfig(participants=2, seed=5, sensors=sensors.SensorModel.ideal(), timestep_s=1e-3,
                               **{**SHORT, "phi_peak_deg": 60.0})          # shorter trials: 45 -> 60 -> 45 deg
+    # (1 ms: the engines' parity does not depend on the step, and MJX's loop costs steps)
     lines = []
     nat = cohort.simulate_cohort(cfg, tmp_path / "native", backend="native", progress=lines.append)
     mjx = cohort.simulate_cohort(cfg, tmp_path / "mjx", backend="mjx", batch="loop")
@@ -204,6 +205,30 @@ def test_native_and_mjx_make_the_same_cohort(tmp_path):
         for c in a:
             np.testing.assert_allclose(a[c], b[c], rtol=0, atol=1e-9 * max(np.abs(b[c]).max(), 1e-12),
                                        err_msg=f"{t.id} {c}")
+
+
+def test_the_generators_torques_converge_with_its_step_and_the_draws_do_not_move(tmp_path):
+    """The same cohort at 1, 0.25 and 0.125 ms (ideal sensors, so the files hold the simulated signals): the
+    people, delays, gains and biases are the seed's whatever the step, and the torques at 1 ms are much farther
+    from 0.125 ms than those at 0.25 ms.  Measured: 1 ms is 10.7x farther in squares (the drives' torque where a
+    ramp starts or stops, up to 1.7 sigma RMS in a 90 deg/s trial; datasets/README.md, "Simulation")."""
+    out = {}
+    for dt in (1e-3, 2.5e-4, 1.25e-4):
+        cfg = cohort.CohortConfig(participants=1, seed=5, sensors=sensors.SensorModel.ideal(), timestep_s=dt, **SHORT)
+        res = cohort.simulate_cohort(cfg, tmp_path / f"{dt:g}")
+        doc = json.loads(res.truth.read_text())
+        assert doc["generator"]["timestep_s"] == dt
+        out[dt] = doc, {t.id: trialio.read_trial(res.dataset / t.file)[0]
+                        for t in datasets.load(res.dataset).manifest.trials}
+    drawn = lambda doc: (doc["device"], doc["participants"], doc["trials"])
+    assert drawn(out[1e-3][0]) == drawn(out[1.25e-4][0]) == drawn(out[2.5e-4][0])
+    ref = out[1.25e-4][1]
+    far = lambda dt: sum(float(np.sum((out[dt][1][tid][c] - ref[tid][c]) ** 2)) / 0.05 ** 2
+                         for tid in ref for c in trialio.TORQUES)
+    assert set(ref) == {"P01_I_p90", "P01_IV_locked"}
+    assert far(1e-3) > 4.0 * far(2.5e-4) > 0.0, (far(1e-3), far(2.5e-4))
+    with pytest.raises(ValueError, match="timestep_s = 0.0003"):
+        cohort.CohortConfig(timestep_s=3e-4)
 
 
 def test_simulate_cohort_command_refuses_to_overwrite(cohorts, tmp_path, capsys):

@@ -79,9 +79,15 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the summary here")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
     ap.add_argument("--max-iterations", type=int, default=None)
+    ap.add_argument("--cohort", type=Path, default=None,
+                    help="a folder of `coexos-id simulate-cohort` (DIR/dataset, DIR/truth.json) instead of the "
+                         "bundled cohort: another seed, or the same one simulated at another step")
     ap.add_argument("--start-from", type=Path, default=None,
                     help="start from this checkpoint of another recipe (the labels both have)")
     args = ap.parse_args(argv)
+    global DATASET, TRUTH
+    if args.cohort is not None:
+        DATASET, TRUTH = args.cohort / "dataset", args.cohort / "truth.json"
     from coexos_id import jaxsetup
     from coexos_id.identify.config import FitConfig
     cfg = FitConfig.load(RECIPE)
@@ -99,7 +105,7 @@ def main(argv=None) -> int:
     noise = {"d_mm": sensors.draw_wire.noise_sd_m * 1e3, "T_nm": sensors.torque.noise_sd_nm}
     trials = problem.raw_trials_from_dataset(datasets.load(DATASET))
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"machine: {describe()}; {len(trials)} trials; recipe {RECIPE.relative_to(ROOT)}", flush=True)
+    print(f"machine: {describe()}; {len(trials)} trials of {DATASET}; recipe {RECIPE.relative_to(ROOT)}", flush=True)
     t0 = time.perf_counter()
     u_start = None
     if args.start_from is not None and not args.resume:
@@ -110,7 +116,7 @@ def main(argv=None) -> int:
                      u_start=u_start)
     doc = summarise(result, noise)
     doc.update(machine=describe(), elapsed_s=time.perf_counter() - t0, noise_levels=noise,
-               recipe=str(RECIPE.relative_to(ROOT)), resumed=args.resume)
+               recipe=str(RECIPE.relative_to(ROOT)), resumed=args.resume, dataset=str(DATASET))
     rows = doc["parameters"]
     print(f"{result.iterations} iterations, {'converged' if result.converged else 'iteration limit'}, "
           f"{doc['elapsed_s']:.0f} s")

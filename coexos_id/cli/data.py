@@ -112,6 +112,10 @@ def _add_simulate_cohort(sub) -> None:
     p.add_argument("--speed", type=number("deg/s", gt=0, hi=1000), default=cohort.CohortConfig.speed_deg_s,
                    metavar="DEG_S", help="mean elevation speed (default %(default)s; the trial length scales "
                                          "with 1/speed)")
+    p.add_argument("--timestep", type=number("s", gt=0, hi=1e-3), default=cohort.CohortConfig.timestep_s,
+                   metavar="S", help="simulation step: 1 ms divided by a whole number (it logs at 1 kHz; "
+                                     "default %(default)g s; 0.001 runs 4x faster, its torques up to 2.5x the "
+                                     "sensor's noise off where a ramp starts or stops)")
     p.add_argument("--female-fraction", type=number(lo=0, hi=1), default=0.0, metavar="F",
                    help="fraction of female participants, 0..1 (default %(default)g)")
     p.add_argument("--ideal-sensors", action="store_true", help="no noise, bias, quantisation or delays")
@@ -217,6 +221,7 @@ def run_simulate_cohort(args) -> int:
         cfg = cohort.CohortConfig(
             participants=args.participants, seed=args.seed, sample_rate_hz=args.sample_rate,
             protocol=cohort.PROTOCOLS[args.protocol], speed_deg_s=args.speed, female_fraction=args.female_fraction,
+            timestep_s=args.timestep,
             sensors=sensors.SensorModel.ideal() if args.ideal_sensors else sensors.SensorModel(),
             measurement=(population.MeasurementError.exact() if args.exact_measurements
                          else population.MeasurementError()),

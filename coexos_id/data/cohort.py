@@ -56,6 +56,7 @@ DATASET_DIR = "dataset"
 TRUTH_FORMAT = "coexos-id/cohort-truth"
 TRUTH_VERSION = 1
 SOURCE = "coexos-id simulate-cohort"
+LOG_DT_S = 1e-3                  # the simulation logs every 1 ms; the sensor models sample that log
 
 
 # ---------------------------------------------------------------------------
@@ -103,6 +104,10 @@ class CohortConfig:
     phi_peak_deg: float = 120.0
     female_fraction: float = 0.0    # the paper's cohort: 177 cm / 72 kg mean, sex not reported
     side: str = "right"             # the paper strapped the right arm of every participant
+    # The simulation's step (1 ms divided by a whole number; it logs at 1 kHz whatever the step).  0.25 ms: at 1 ms
+    # the drives' torque where a ramp starts or stops is up to 2.5 sigma of the torque noise off the converged
+    # value (datasets/README.md, "Simulation"); the truth must be finer than any fit's step (fit: 0.5 ms).
+    timestep_s: float = 0.00025
     sensors: sensors.SensorModel = sensors.SensorModel()
     measurement: MeasurementError = MeasurementError()
     name: str = "synthetic cohort"
@@ -120,6 +125,13 @@ class CohortConfig:
             raise ValueError(f"side must be one of {names.SIDES}")
         if not self.protocol:
             raise ValueError("the protocol has no trials")
+        if not 1e-4 <= self.timestep_s <= LOG_DT_S or abs(LOG_DT_S / self.timestep_s - self.substeps) > 1e-9:
+            raise ValueError(f"timestep_s = {self.timestep_s}: give 1 ms divided by a whole number, at least 0.1 ms "
+                             f"(the simulation logs at 1 kHz)")
+
+    @property
+    def substeps(self) -> int:
+        return log_substeps(self.timestep_s)
 
     def spec(self, plan: TrialPlan) -> protocol.TrialSpec:
         kw = {k: v for k, v in (("plane_deg", plan.plane_deg), ("elbow_deg", plan.elbow_deg),
@@ -133,13 +145,18 @@ class CohortConfig:
         return {"participants": self.participants, "seed": self.seed, "sample_rate_hz": self.sample_rate_hz,
                 "protocol": [dataclasses.asdict(p) for p in self.protocol], "speed_deg_s": self.speed_deg_s,
                 "settle_s": self.settle_s, "hold_s": self.hold_s, "phi_peak_deg": self.phi_peak_deg,
-                "female_fraction": self.female_fraction, "side": self.side,
+                "female_fraction": self.female_fraction, "side": self.side, "timestep_s": self.timestep_s,
                 "sensors": dataclasses.asdict(self.sensors), "measurement": dataclasses.asdict(self.measurement)}
 
 
 
 # ---------------------------------------------------------------------------
 # Simulation
+
+def log_substeps(timestep_s: float) -> int:
+    """Simulation steps of ``timestep_s`` per 1 kHz log sample."""
+    return max(int(round(LOG_DT_S / timestep_s)), 1)
+
 
 def _batch_mode(batch: str) -> str:
     if batch != "auto":
@@ -151,14 +168,15 @@ def _batch_mode(batch: str) -> str:
 
 
 def _simulate_group(specs_by_plan, members: list[DrawnParticipant], device: dict[str, float], side: str, sex: str,
-                    run: tuple[str, str], progress: Callable[[str], None], emit: Callable) -> None:
+                    run: tuple[str, str], progress: Callable[[str], None], emit: Callable,
+                    timestep_s: float = LOG_DT_S) -> None:
     """Simulate participants of one (side, sex) at 1 kHz; ``emit(member, plan index, trajectory)`` each trial
     as soon as it is done (trajectories are not kept: 1 kHz logs of a large cohort do not fit in memory).
     ``run``: (backend, MJX batch mode); native runs every participant x trial as a lane of one call."""
     from coexos_id.experiments import simulate as experiments
     from coexos_id.model import params
     plist = [params.from_flat({**device, **m.parameters}) for m in members]
-    sim = experiments.simulator(side, sex, 1)
+    sim = experiments.simulator(side, sex, log_substeps(timestep_s), timestep_s)
     specs = [spec for _, spec in specs_by_plan]
     for i, j, traj in experiments.trial_rollouts(sim, plist, specs, backend=run[0], batch=run[1],
                                                  progress=progress):
@@ -232,7 +250,7 @@ def simulate_cohort(cfg: CohortConfig, out: str | os.PathLike, *, overwrite: boo
         for sex in sorted({m.sex for m in members}):
             group = [m for m in members if m.sex == sex]
             progress(f"simulating {len(group)} {sex} participant(s) x {len(specs)} trials ({mode}) ...")
-            _simulate_group(specs, group, device, cfg.side, sex, run, progress, emit)
+            _simulate_group(specs, group, device, cfg.side, sex, run, progress, emit, cfg.timestep_s)
         order = sorted(done)                      # participant, then protocol order
         trials = tuple(done[key][0] for key in order)
         truth_trials = {done[key][0].id: done[key][1] for key in order}

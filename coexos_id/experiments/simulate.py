@@ -29,8 +29,9 @@ NATIVE_CALL_BYTES = 1 << 30
 
 
 @functools.lru_cache(maxsize=8)
-def simulator(side: str = "right", sex: str = "male", substeps: int = 10) -> Simulator:
-    return Simulator(side, sex, substeps)
+def simulator(side: str = "right", sex: str = "male", substeps: int = 10, timestep_s: float | None = None) -> Simulator:
+    """One simulator per (side, sex, substeps, step); ``timestep_s`` None: the model's own (1 ms)."""
+    return Simulator(side, sex, substeps, timestep=timestep_s)
 
 
 @functools.lru_cache(maxsize=8)
