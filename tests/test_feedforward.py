@@ -9,6 +9,8 @@ the torque's rate with the fitted delay as its coefficient, and the torque goes 
 low-pass first (``feedforward_torque_lowpass_hz``).
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from test_sensor_errors import BUNDLED, TRUTH, at_truth, dataset_at_truth
@@ -125,3 +127,24 @@ def test_the_lowpass_is_zero_phase_and_keeps_slow_torque():
     inner = slice(2000, -2000)
     np.testing.assert_allclose(out[inner], slow[inner], atol=3e-3)
     assert np.std((out - slow)[inner]) < 0.05 * np.std(fast)             # |H(50 Hz)| = 0.025
+
+
+def test_a_trials_residuals_do_not_depend_on_the_longer_trials_beside_it(p01_at_truth):
+    """P01's Experiment I cut to 6.5 s, fitted alone and in one batch with the full (8.25 s) Experiment II:
+    padded to the longer trial, its residuals are the same to 1e-6 sigma.  Until session 17 the padding's
+    feed-forward was zero -- no tracking error, so the simulated drives let the arm's load go -- and the
+    last sample fell into it: T2 was ~100 sigma off there (every shorter trial of a designed session)."""
+    trials, truth, _ = p01_at_truth
+    one, two = (next(t for t in trials if t.trial_id == f"P01_{s}") for s in ("I_p90", "II_p90"))
+    keep = np.asarray(one.columns["time_s"]) <= np.asarray(one.columns["time_s"])[0] + 6.5 + 1e-9
+    short = dataclasses.replace(one, columns={k: np.asarray(v)[keep] for k, v in one.columns.items()})
+    alone = at_truth([short], truth)[0]
+    beside = at_truth([short, two], truth)[0]
+    m = alone.batch.t_meas.shape[1]
+    assert beside.batch.t_meas.shape[1] > m and beside.batch.q_ref.shape[1] > alone.batch.q_ref.shape[1]
+    r_alone = alone.evaluate(alone.u0)[2][0]
+    r_beside = beside.evaluate(beside.u0)[2][0]
+    M = beside.batch.t_meas.shape[1]
+    ours = np.concatenate([np.arange(3 * m), 3 * M + np.arange(5 * m)])        # its own samples in the padded rows
+    np.testing.assert_allclose(r_beside[ours], r_alone, rtol=0, atol=1e-6)
+    assert np.all(r_beside[3 * m:3 * M] == 0) and np.all(r_beside[3 * M + 5 * m:] == 0)   # padding carries no weight

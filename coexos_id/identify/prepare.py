@@ -91,7 +91,8 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Para
     weight = (t >= start_transient_s).astype(float)[:, None]
     return residuals.TrialData(Condition(np.asarray(raw.lock, float), np.asarray(raw.strapped, float)), q, qd, t,
                                d, tq, np.ones_like(d) * weight, np.ones_like(tq) * weight,
-                               jax.tree.map(np.asarray, fixed), ff_e, ff_ed), n_sim
+                               jax.tree.map(np.asarray, fixed), ff_e, ff_ed,
+                               t_end=np.float64((n_sim // sim.substeps - 1) * sim.log_dt)), n_sim
 
 
 def lowpass(x: np.ndarray, cutoff_hz: float, dt: float) -> np.ndarray:
@@ -127,14 +128,14 @@ def pad_batch(trials: list[residuals.TrialData], n_sims: list[int], cfg: FitConf
         pad = lambda a: np.concatenate([a, np.zeros((pm,) + a.shape[1:])])
         t_meas = np.concatenate([tr.t_meas, np.full(pm, tr.t_meas[-1])])
         ff = {}
-        if tr.ff_e is not None:     # past the end: no tracking error (the reference holds still)
-            k = tr.ff_e.shape[0]
-            ff = {"ff_e": np.concatenate([tr.ff_e, np.zeros((k, ps, 5))], 1),
+        if tr.ff_e is not None:     # past the end (never read: TrialData.t_end) the reference holds still, and so
+            k = tr.ff_e.shape[0]    # does its tracking error, which holds the arm's load
+            ff = {"ff_e": np.concatenate([tr.ff_e, np.repeat(tr.ff_e[:, -1:], ps, 1)], 1),
                   "ff_ed": np.concatenate([tr.ff_ed, np.zeros((k, ps, 5))], 1)}
         out.append(residuals.TrialData(tr.cond, q, qd, t_meas, pad(tr.d_meas), pad(tr.t2_meas),
                                        pad(tr.d_weight) / cfg.displacement_noise_m,
                                        pad(tr.t_weight) / cfg.torque_noise_nm, tr.base, **ff,
-                                       sensor_model=sensor_model(cfg)))
+                                       sensor_model=sensor_model(cfg), t_end=tr.t_end))
     return jax.tree.map(lambda *x: np.stack(x), *out)
 
 

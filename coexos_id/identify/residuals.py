@@ -63,6 +63,10 @@ class TrialData:
     sensor_model: jax.Array | None = None
     # (2,) which sensor errors are profiled (``sensor_errors``): [torque offsets (1) or not (0), precision
     # 1/sd^2 of the draw-wire gains' prior around 1 (0: gains not fitted)]; None: neither
+    t_end: jax.Array | None = None
+    # () the time [s] of the trial's own last simulated log sample: the simulated readings are taken no later
+    # (what the grid's end gives a trial alone); the rows after it pad the trial to the batch's longest.
+    # None: the grid's end
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,8 +237,9 @@ class TrialPrelude:
         """Simulated minus measured readings of d1-d3 and T1-T5 at the measured (delayed) times, weighted:
         (M*8,).  The simulated readings carry the sensor errors that fit best (:func:`sensor_errors`)."""
         tau_d, tau_t = self.offsets(x)
-        d_sim = _interp(trial.t_meas - tau_d, time_s, qpos[:, self.slider_q], xp)
-        t_sim = _interp(trial.t_meas - tau_t, time_s, torque_nm, xp)
+        at = (lambda t: t) if trial.t_end is None else (lambda t: xp.minimum(t, trial.t_end))
+        d_sim = _interp(at(trial.t_meas - tau_d), time_s, qpos[:, self.slider_q], xp)
+        t_sim = _interp(at(trial.t_meas - tau_t), time_s, torque_nm, xp)
         gain, offset = sensor_errors(trial, d_sim, t_sim, xp)
         r_d = (gain * d_sim - trial.d_meas) * trial.d_weight
         r_t = (t_sim + offset - trial.t2_meas) * trial.t_weight
