@@ -209,7 +209,7 @@ def test_native_and_mjx_make_the_same_cohort(tmp_path):
 
 def test_the_generators_torques_converge_with_its_step_and_the_draws_do_not_move(tmp_path):
     """The same cohort at 1, 0.25 and 0.125 ms (ideal sensors, so the files hold the simulated signals): the
-    people, delays, gains and biases are the seed's whatever the step, and the torques at 1 ms are much farther
+    people and every trial's record are the seed's whatever the step, and the torques at 1 ms are much farther
     from 0.125 ms than those at 0.25 ms.  Measured: 1 ms is 10.7x farther in squares (the drives' torque where a
     ramp starts or stops, up to 1.7 sigma RMS in a 90 deg/s trial; datasets/README.md, "Simulation")."""
     out = {}

@@ -112,7 +112,7 @@ def _add_simulate_cohort(sub) -> None:
     p.add_argument("--speed", type=number("deg/s", gt=0, hi=1000), default=cohort.CohortConfig.speed_deg_s,
                    metavar="DEG_S", help="mean elevation speed (default %(default)s; the trial length scales "
                                          "with 1/speed)")
-    p.add_argument("--timestep", type=number("s", gt=0, hi=1e-3), default=cohort.CohortConfig.timestep_s,
+    p.add_argument("--timestep", type=number("s", lo=1e-4, hi=1e-3), default=cohort.CohortConfig.timestep_s,
                    metavar="S", help="simulation step: 1 ms divided by a whole number (it logs at 1 kHz; "
                                      "default %(default)g s; 0.001 runs 4x faster, its torques up to 2.5x the "
                                      "sensor's noise off where a ramp starts or stops)")

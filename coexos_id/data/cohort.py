@@ -169,7 +169,7 @@ def _batch_mode(batch: str) -> str:
 
 def _simulate_group(specs_by_plan, members: list[DrawnParticipant], device: dict[str, float], side: str, sex: str,
                     run: tuple[str, str], progress: Callable[[str], None], emit: Callable,
-                    timestep_s: float = LOG_DT_S) -> None:
+                    timestep_s: float) -> None:
     """Simulate participants of one (side, sex) at 1 kHz; ``emit(member, plan index, trajectory)`` each trial
     as soon as it is done (trajectories are not kept: 1 kHz logs of a large cohort do not fit in memory).
     ``run``: (backend, MJX batch mode); native runs every participant x trial as a lane of one call."""

@@ -35,9 +35,10 @@ def simulator(side: str = "right", sex: str = "male", substeps: int = 10, timest
 
 
 @functools.lru_cache(maxsize=8)
-def batched_rollout(side: str = "right", sex: str = "male", substeps: int = 10):
-    """The MJX rollout vmapped over parameter sets (their leading axis), compiled once per (side, sex, substeps)."""
-    return jax.jit(jax.vmap(simulator(side, sex, substeps).rollout, in_axes=(0, None, None, None, None)))
+def batched_rollout(side: str = "right", sex: str = "male", substeps: int = 10, timestep_s: float | None = None):
+    """The MJX rollout vmapped over parameter sets (their leading axis), compiled once per (side, sex, substeps,
+    step)."""
+    return jax.jit(jax.vmap(simulator(side, sex, substeps, timestep_s).rollout, in_axes=(0, None, None, None, None)))
 
 
 def simulate(spec: protocol.TrialSpec, p: Params, *, side: str = "right", sex: str = "male",
@@ -73,7 +74,7 @@ def trial_rollouts(sim: Simulator, ps: Sequence[Params], specs: Sequence[protoco
         if batch == "vmap":
             t0 = time.perf_counter()
             stacked = jax.tree.map(lambda *x: np.stack(x), *ps)
-            trajs = jax.tree.map(np.asarray, batched_rollout(sim.side, sim.sex, sim.substeps)(
+            trajs = jax.tree.map(np.asarray, batched_rollout(sim.side, sim.sex, sim.substeps, sim.dt)(
                 stacked, spec.condition(), q, qd, cfg))
             progress(f"  trial {j + 1}/{len(specs)}: {len(ps)} x {q.shape[0]} steps in "
                      f"{time.perf_counter() - t0:.1f} s (mjx, vmap)")
