@@ -148,6 +148,13 @@ def dphys_du(u, lo, hi):
     return (hi - lo) * s * (1 - s)
 
 
+def reading_times(trial: TrialData, delay_s, xp=jnp):
+    """The simulated times a stream's samples read: ``t_meas - delay``, no later than the trial's own last
+    simulated sample (``TrialData.t_end``: never the padding of a shorter trial)."""
+    t = trial.t_meas - delay_s
+    return t if trial.t_end is None else xp.minimum(t, trial.t_end)
+
+
 def _interp(t_query, t_grid, values, xp=jnp):
     """Linear interpolation of (T, k) values on a uniform grid at t_query (M,) -> (M, k)."""
     dt = t_grid[1] - t_grid[0]
@@ -237,9 +244,8 @@ class TrialPrelude:
         """Simulated minus measured readings of d1-d3 and T1-T5 at the measured (delayed) times, weighted:
         (M*8,).  The simulated readings carry the sensor errors that fit best (:func:`sensor_errors`)."""
         tau_d, tau_t = self.offsets(x)
-        at = (lambda t: t) if trial.t_end is None else (lambda t: xp.minimum(t, trial.t_end))
-        d_sim = _interp(at(trial.t_meas - tau_d), time_s, qpos[:, self.slider_q], xp)
-        t_sim = _interp(at(trial.t_meas - tau_t), time_s, torque_nm, xp)
+        d_sim = _interp(reading_times(trial, tau_d, xp), time_s, qpos[:, self.slider_q], xp)
+        t_sim = _interp(reading_times(trial, tau_t, xp), time_s, torque_nm, xp)
         gain, offset = sensor_errors(trial, d_sim, t_sim, xp)
         r_d = (gain * d_sim - trial.d_meas) * trial.d_weight
         r_t = (t_sim + offset - trial.t2_meas) * trial.t_weight

@@ -53,10 +53,7 @@ def _row_segments(trial: TrialData, taus: tuple[float, float], seg: Segmentation
     n = seg.n_seg * seg.n_log
     out = []
     for tau, width in zip(taus, (3, 5)):
-        t = np.asarray(trial.t_meas) - tau
-        if trial.t_end is not None:         # as measurement_residual reads them
-            t = np.minimum(t, np.asarray(trial.t_end))
-        x = np.clip(t / log_dt, 0.0, n - 1.000001)
+        x = np.clip(np.asarray(residuals.reading_times(trial, tau, np)) / log_dt, 0.0, n - 1.000001)
         i = np.floor(x).astype(int)
         pair = np.stack([i // seg.n_log, (i + 1) // seg.n_log], axis=1)
         out.append(np.repeat(pair, width, axis=0))
