@@ -119,6 +119,7 @@ def test_simulate_session_writes_a_dataset_that_validates_and_loads_for_the_fit(
     assert raw[1].lock.sum() == 0 and raw[1].strapped.tolist() == [1.0, 1.0]
     cols, meta = trialio.read_trial(out / "trials" / "S02.parquet")
     assert meta["session"] == {"file": "small.toml", "trial": "S02"} and meta["seed"] == 3
+    assert meta["timestep_s"] == 2.5e-4                   # simulate-cohort's step, not the model's 1 ms
     assert meta["protocol"]["move"][0]["elbow_deg"] == 120.0
     # the measured angles follow the session's reference: R4 = 180 - alpha goes 30 -> 60 deg
     r4 = np.degrees(cols["ref_R4_rad"])
@@ -143,6 +144,11 @@ def test_simulate_session_refuses_to_replace_data_and_conflicting_options(small,
     assert cli.main(argv + ["--experiment", "II"]) == 2
     assert "--experiment cannot be used with it" in capsys.readouterr().err
     assert cli.main(argv + ["--speed", "30"]) == 2 and "--speed" in capsys.readouterr().err
+    fresh = ["simulate", "--session", str(small), "--out", str(tmp_path / "ds2")]
+    assert cli.main(fresh + ["--timestep", "0.0003"]) == 2     # 1 ms is not a whole number of them
+    assert "give 1 ms divided by a whole number" in capsys.readouterr().err and not (tmp_path / "ds2").exists()
+    assert cli.main(["simulate", "--out", str(tmp_path / "t.parquet"), "--timestep", "0.0005"]) == 2
+    assert "--timestep is for --session" in capsys.readouterr().err
     shutil.rmtree(out)
     bad = tmp_path / "bad.toml"
     bad.write_text(SMALL.replace("rotation_deg = 10.0", "rotation_deg = 95.0"))

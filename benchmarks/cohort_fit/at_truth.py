@@ -70,10 +70,13 @@ def build(trials, cfg, checkpoint: Path):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint.json of run.py")
+    ap.add_argument("--cohort", type=Path, default=None, help="as run.py's --cohort")
+    ap.add_argument("--timestep", type=float, default=None, help="as run.py's --timestep")
     args = ap.parse_args(argv)
+    if args.cohort is not None:
+        bench.DATASET, bench.TRUTH = args.cohort / "dataset", args.cohort / "truth.json"
     from coexos_id import jaxsetup
-    from coexos_id.identify.config import FitConfig
-    cfg = FitConfig.load(bench.RECIPE)
+    cfg = bench.recipe(args.timestep)
     jaxsetup.configure(x64=cfg.x64)
     from coexos_id.data import datasets
     from coexos_id.identify import problem

@@ -73,6 +73,20 @@ def mapped_start(checkpoint: Path, labels: list[str], u0: np.ndarray) -> tuple[n
     return u, sum(lab in old for lab in labels)
 
 
+def recipe(timestep_s: float | None = None):
+    """``fit/default.toml``; with ``timestep_s`` its simulation step replaced, the sample interval kept."""
+    import dataclasses
+    from coexos_id.identify.config import FitConfig
+    cfg = FitConfig.load(RECIPE)
+    if timestep_s is None:
+        return cfg
+    substeps = round(cfg.timestep_s * cfg.substeps / timestep_s)
+    if substeps < 1 or abs(substeps * timestep_s - cfg.timestep_s * cfg.substeps) > 1e-12:
+        raise SystemExit(f"--timestep {timestep_s}: must divide the recipe's sample interval "
+                         f"{cfg.timestep_s * cfg.substeps:g} s")
+    return dataclasses.replace(cfg, timestep_s=timestep_s, substeps=substeps)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True, help="the fit's working folder (checkpoint.json)")
@@ -82,6 +96,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cohort", type=Path, default=None,
                     help="a folder of `coexos-id simulate-cohort` (DIR/dataset, DIR/truth.json) instead of the "
                          "bundled cohort: another seed, or the same one simulated at another step")
+    ap.add_argument("--timestep", type=float, default=None,
+                    help="the fit's simulation step [s] instead of the recipe's (e.g. the generator's 0.00025)")
     ap.add_argument("--start-from", type=Path, default=None,
                     help="start from this checkpoint of another recipe (the labels both have)")
     args = ap.parse_args(argv)
@@ -89,8 +105,7 @@ def main(argv=None) -> int:
     if args.cohort is not None:
         DATASET, TRUTH = args.cohort / "dataset", args.cohort / "truth.json"
     from coexos_id import jaxsetup
-    from coexos_id.identify.config import FitConfig
-    cfg = FitConfig.load(RECIPE)
+    cfg = recipe(args.timestep)
     if args.max_iterations is not None:
         import dataclasses
         cfg = dataclasses.replace(cfg, max_iterations=args.max_iterations)
@@ -105,7 +120,8 @@ def main(argv=None) -> int:
     noise = {"d_mm": sensors.draw_wire.noise_sd_m * 1e3, "T_nm": sensors.torque.noise_sd_nm}
     trials = problem.raw_trials_from_dataset(datasets.load(DATASET))
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"machine: {describe()}; {len(trials)} trials of {DATASET}; recipe {RECIPE.relative_to(ROOT)}", flush=True)
+    print(f"machine: {describe()}; {len(trials)} trials of {DATASET}; recipe {RECIPE.relative_to(ROOT)}, "
+          f"step {cfg.timestep_s * 1e3:g} ms", flush=True)
     t0 = time.perf_counter()
     u_start = None
     if args.start_from is not None and not args.resume:
@@ -116,7 +132,7 @@ def main(argv=None) -> int:
                      u_start=u_start)
     doc = summarise(result, noise)
     doc.update(machine=describe(), elapsed_s=time.perf_counter() - t0, noise_levels=noise,
-               recipe=str(RECIPE.relative_to(ROOT)), resumed=args.resume, dataset=str(DATASET))
+               recipe=str(RECIPE.relative_to(ROOT)), timestep_s=cfg.timestep_s, resumed=args.resume, dataset=str(DATASET))
     rows = doc["parameters"]
     print(f"{result.iterations} iterations, {'converged' if result.converged else 'iteration limit'}, "
           f"{doc['elapsed_s']:.0f} s")

@@ -94,6 +94,9 @@ def register(sub) -> None:
                         "of one paper trial (--experiment ... --speed)")
     p.add_argument("--seed", type=number("seed", lo=0, hi=2**63 - 1, integer=True), default=0,
                    help="with --session: seed of the sensor models' noise, biases and delays (default %(default)s)")
+    p.add_argument("--timestep", type=number("s", lo=1e-4, hi=1e-3), default=None, metavar="S",
+                   help="with --session: simulation step, 1 ms divided by a whole number (default 0.00025, "
+                        "simulate-cohort's; it logs at 1 kHz and samples that log at 100 Hz)")
     p.add_argument("--x64", action="store_true", help="simulate in float64 (MJX; the native engine always is; "
                                                       "--session always does)")
     add_backend_argument(p)
@@ -155,6 +158,8 @@ def run_simulate(args) -> int:
     from coexos_id.data import trialio
     from coexos_id.experiments import simulate as experiments
     args.experiment = args.experiment or "I"
+    if args.timestep is not None:
+        raise UserError("--timestep is for --session; one paper trial simulates at the model's 1 ms")
     if args.out.exists() and not args.overwrite:
         raise UserError(f"{args.out} exists; pass --overwrite to replace it")
     spec, p = trial_from_args(args)
@@ -192,7 +197,8 @@ def run_simulate_session(args) -> int:
         out = session_dataset.simulate_session(
             session, p, args.out, session_file=args.session.name, side=args.side, seed=args.seed,
             backend=args.backend, overwrite=args.overwrite, params_file=str(args.params or "defaults"),
-            progress=cohort.stderr_progress)
+            progress=cohort.stderr_progress,
+            timestep_s=cohort.CohortConfig.timestep_s if args.timestep is None else args.timestep)
     except (ValueError, FloatingPointError) as e:
         raise UserError(str(e)) from None
     print(f"wrote {out} (participant P01, {len(session.trials)} trial(s), {session.duration_s:.1f} s; "

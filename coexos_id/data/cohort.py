@@ -125,9 +125,7 @@ class CohortConfig:
             raise ValueError(f"side must be one of {names.SIDES}")
         if not self.protocol:
             raise ValueError("the protocol has no trials")
-        if not 1e-4 <= self.timestep_s <= LOG_DT_S or abs(LOG_DT_S / self.timestep_s - self.substeps) > 1e-9:
-            raise ValueError(f"timestep_s = {self.timestep_s}: give 1 ms divided by a whole number, at least 0.1 ms "
-                             f"(the simulation logs at 1 kHz)")
+        check_timestep(self.timestep_s)
 
     @property
     def substeps(self) -> int:
@@ -156,6 +154,13 @@ class CohortConfig:
 def log_substeps(timestep_s: float) -> int:
     """Simulation steps of ``timestep_s`` per 1 kHz log sample."""
     return max(int(round(LOG_DT_S / timestep_s)), 1)
+
+
+def check_timestep(timestep_s: float) -> None:
+    """A generator's simulation step: 1 ms divided by a whole number, at least 0.1 ms (ValueError)."""
+    if not 1e-4 <= timestep_s <= LOG_DT_S or abs(LOG_DT_S / timestep_s - log_substeps(timestep_s)) > 1e-9:
+        raise ValueError(f"timestep_s = {timestep_s}: give 1 ms divided by a whole number, at least 0.1 ms "
+                         f"(the simulation logs at 1 kHz)")
 
 
 def _batch_mode(batch: str) -> str:

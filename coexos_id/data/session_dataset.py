@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from coexos_id.data import trialio
+from coexos_id.data import cohort
 from coexos_id.data.cohort import stream_columns
 from coexos_id.data.datasets import validate
 from coexos_id.data.manifest import write_manifest
@@ -51,8 +52,13 @@ def participant_from_params(p, pid: str = "P01", side: str = "right", sex: str =
 def simulate_session(session: session_plan.Session, p, out: str | os.PathLike, *, session_file: str = "session",
                      side: str = "right", seed: int = 0, participant: str = "P01", backend: str = "auto",
                      sensor_model: sensors.SensorModel = sensors.SensorModel(), overwrite: bool = False,
-                     params_file: str = "defaults", progress: Callable[[str], None] | None = None) -> Path:
+                     params_file: str = "defaults", progress: Callable[[str], None] | None = None,
+                     timestep_s: float = cohort.CohortConfig.timestep_s) -> Path:
     """Simulate, measure and write every trial of ``session`` for parameters ``p``: the dataset ``out``.
+
+    As ``simulate-cohort`` does: simulated at ``timestep_s`` (1 ms divided by a whole number; default the
+    cohort generator's 0.25 ms, which its torques need: ``datasets/README.md``, "Simulation"), logged at
+    1 kHz, and sampled from that log at 100 Hz with the sensors' delays.
 
     Refuses an existing ``out`` that is a file or a non-empty folder unless ``overwrite``, and even
     then one that this function did not write (FileExistsError; nothing is changed)."""
@@ -60,10 +66,11 @@ def simulate_session(session: session_plan.Session, p, out: str | os.PathLike, *
     progress = progress or (lambda line: None)
     out = Path(out)
     _check_out(out, overwrite)
+    cohort.check_timestep(timestep_s)
     if bad := [t.id for t in session.trials if not _valid_id(t.id)]:
         raise ValueError(f"trial id(s) {bad}: a dataset's trial id starts with a letter or digit")
     info = participant_from_params(p, participant, side)
-    sim = experiments.simulator(side, info.sex)
+    sim = experiments.simulator(side, info.sex, cohort.log_substeps(timestep_s), timestep_s)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}-"))
     try:
@@ -136,7 +143,8 @@ def _write_trial(root: Path, trial: session_plan.SessionTrial, sim, traj, part: 
             "elbow_deg": info.elbow_deg, "locked": list(info.locked), "strapped": list(info.strapped),
             "sample_rate_hz": SAMPLE_RATE_HZ, "side": part.side,
             "protocol": session_plan.session_document(session_plan.Session((trial,)))["trial"][0],
-            "session": {"file": session_file, "trial": trial.id}, "source": SOURCE, "seed": seed}
+            "session": {"file": session_file, "trial": trial.id}, "source": SOURCE, "seed": seed,
+            "timestep_s": float(sim.dt)}
     trialio.write_trial(root / info.file, cols, meta)
     return info
 
