@@ -5,13 +5,26 @@ import platform
 from pathlib import Path
 
 
-def describe() -> str:
-    model = platform.machine()
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or the architecture where there is none."""
     cpuinfo = Path("/proc/cpuinfo")
     for line in cpuinfo.read_text().splitlines() if cpuinfo.exists() else ():
         if line.startswith("model name"):
-            model = line.split(":", 1)[1].strip()
-            break
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def uptime_line() -> str:
+    """``uptime``'s line (the machine's load), or the load averages where there is no ``uptime``."""
+    import subprocess
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "load average: " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def describe() -> str:
+    model = cpu_model()
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:          # not on Linux

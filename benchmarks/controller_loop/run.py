@@ -60,25 +60,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
-def _uptime() -> str:
-    """``uptime``'s line (the machine's load), or the load averages where there is no ``uptime``."""
-    import subprocess
-    try:
-        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "load average: " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from machine_info import cpu_model, uptime_line  # noqa: E402
 
 
 def _stats(x) -> dict:
@@ -247,7 +230,7 @@ def session_gaps(seconds: float = 10.0, rt_priority: int | None = None, sync_sou
             "heartbeat_gap_at_s": hb["at_s"], "sync_frames": sync["frames"],
             "sync_largest_gap_ms": 1e3 * (sync["largest_gap_s"] or float("nan")), "sync_gap_at_s": sync["at_s"],
             "run_cycles": res.run.run_cycles, "skipped_ticks": res.run.skipped_ticks,
-            "events": res.summary["safety_events"][:3], "load_average": _uptime()}
+            "events": res.summary["safety_events"][:3], "load_average": uptime_line()}
 
 
 def _print_a4(r: dict) -> None:
@@ -328,8 +311,8 @@ def main(argv=None) -> int:
     both = not (args.timing or args.quality or args.realtime_sim or args.gaps)
     from coexos_id import jaxsetup
     jaxsetup.configure(x64=True)
-    out = {"machine": f"{_cpu()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-           "load_average_start": os.getloadavg(), "uptime_start": _uptime()}
+    out = {"machine": f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+           "load_average_start": os.getloadavg(), "uptime_start": uptime_line()}
     print(f"machine: {out['machine']}; load average at start {out['load_average_start'][0]:.2f} "
           f"(other engineers share the CPU)")
     if args.timing or both:
@@ -406,7 +389,7 @@ def main(argv=None) -> int:
                       f"{_pct(r['radial_sum_n'], base['radial_sum_n']):7.1f}%{_pct(r['axial_sum_n'], base['axial_sum_n']):7.1f}%"
                       f"{_pct(r['effective_r2_nm'], base['effective_r2_nm']):8.1f}%")
     out["load_average_end"] = os.getloadavg()
-    out["uptime_end"] = _uptime()
+    out["uptime_end"] = uptime_line()
     print(f"\nload average at the end {out['load_average_end'][0]:.2f}")
     if args.json:
         args.json.write_text(json.dumps(out, indent=2, default=str))
