@@ -95,7 +95,12 @@ def main(argv=None) -> int:
     z = (x1 - x) / (np.sqrt(np.diag(C)) * np.abs(np.asarray(dphys_du(u, pb.lo, pb.hi))))
     truth = bench.truth_by_label(labels)
     rows = sorted((j for j, lab in enumerate(labels) if lab in truth), key=lambda j: -abs(z[j]))
-    print(f"bias over its standard deviation: |z| > 1.96 for {sum(abs(z[j]) > 1.96 for j in rows)} of {len(rows)}")
+    from scipy.stats import norm
+    zz = np.array([z[j] for j in rows])
+    expected = float(np.sum(norm.cdf(-1.96 - zz) + norm.cdf(-1.96 + zz)))
+    print(f"bias over its standard deviation: |z| > 1.96 for {sum(abs(zz) > 1.96)} of {len(rows)}; with the noise "
+          f"added, intervals of the right width would miss {expected:.1f} of them ({0.05 * len(rows):.1f} "
+          "without the bias)")
     for j in rows[:12]:
         print(f"  {labels[j]:52s} {100 * (x1[j] - x[j]) / x[j]:+8.3f} %  z {z[j]:+6.2f}")
     return 0
