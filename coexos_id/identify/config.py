@@ -25,7 +25,8 @@ PARTICIPANT_PREFIXES = ("tissue.", "shoulder.")
 SETUP_PREFIXES = ("geometry.", "arm.")
 # The drives' parameters that act between motor and output torque sensor: with the fit's drives
 # following the measured angles (``drive_feedforward``) they change the simulated channels by little (the
-# viscous term: a few noise units of T2 over the bundled cohort, benchmarks/cohort_fit/README.md), so they
+# generator's values for the defaults: the noise-free model error 245 -> 234 over the bundled cohort,
+# nearly all T2; benchmarks/cohort_fit/README.md, session 18), so they
 # are not in the default recipe and fitting them draws a warning; identifying them needs motor
 # currents (fit/README.md, "Time step").
 DRIVE_PARAMETERS_BEHIND_SENSOR = ("coulomb_nm", "stribeck_nm", "viscous_nm_s_per_rad", "armature_kg_m2")
