@@ -8,10 +8,15 @@ its step, the drives' feed-forward rebuilt from the measured angles and torques,
 the fit's values.  Printed: that error in noise units (sum of squared weighted residuals) by channel and
 trial; with ``--bias``, one Gauss-Newton step from the truth (the point a fit of these data reaches) and
 each parameter's shift over its standard deviation (the datasheet's noise levels).  A shift of 2 standard
-deviations is a 95 % interval that misses by itself, before any noise.
+deviations is a 95 % interval that misses by itself, before any noise.  With ``--replica SEED`` (and
+``--bias``) the same step on the noise-free cohort with white sensor noise and the encoders' quantisation
+added (one draw), once in the fitted channels only and once also in what the drives' feed-forward reads:
+the sum of z^2 over the parameters (about their number, plus the bias's, if the intervals count all the
+noise) tells how much the noise that enters the simulation as an input adds.
 
     .venv/bin/python benchmarks/cohort_fit/model_error.py --out /tmp/ideal              # ~1 min on 2 cores
     .venv/bin/python benchmarks/cohort_fit/model_error.py --out /tmp/ideal --bias       # + ~4 min
+    .venv/bin/python benchmarks/cohort_fit/model_error.py --out /tmp/ideal --bias --replica 1  # + ~2 min
     .venv/bin/python benchmarks/cohort_fit/model_error.py --out /tmp/ideal --lowpass 0 --timestep 0.00025
 """
 
@@ -51,6 +56,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lowpass", type=float, default=None, help="the feed-forward torque's low-pass [Hz] (0: none)")
     ap.add_argument("--truth-drives", action="store_true", help="the drives' friction at the generator's values")
     ap.add_argument("--bias", action="store_true", help="one Gauss-Newton step from the truth: the bias")
+    ap.add_argument("--replica", type=int, default=None, metavar="SEED",
+                    help="with --bias: the step with sensor noise added, in the targets and in the feed-forward")
     args = ap.parse_args(argv)
     cohort = noise_free_cohort(args.out)
     bench.DATASET, bench.TRUTH = cohort / "dataset", cohort / "truth.json"
@@ -89,11 +96,17 @@ def main(argv=None) -> int:
         return 0
     J = np.asarray(J)
     C = np.linalg.pinv(J.T @ J, hermitian=True)
-    du = -C @ (J.T @ r)
-    print(f"one Gauss-Newton step from the truth: {float(r @ r):.1f} -> {float((r + J @ du) @ (r + J @ du)):.1f}")
-    x1 = np.array(to_physical(u + du, pb.lo, pb.hi))
-    z = (x1 - x) / (np.sqrt(np.diag(C)) * np.abs(np.asarray(dphys_du(u, pb.lo, pb.hi))))
+    sd = np.sqrt(np.diag(C)) * np.abs(np.asarray(dphys_du(u, pb.lo, pb.hi)))
     truth = bench.truth_by_label(labels)
+
+    def shift(r):
+        """One Gauss-Newton step from the truth: the physical values reached, and each shift over its sd."""
+        x1 = np.array(to_physical(u - C @ (J.T @ r), pb.lo, pb.hi))
+        return x1, (x1 - x) / sd
+
+    x1, z = shift(r)
+    r1 = r - J @ (C @ (J.T @ r))
+    print(f"one Gauss-Newton step from the truth: {float(r @ r):.1f} -> {float(r1 @ r1):.1f}")
     rows = sorted((j for j, lab in enumerate(labels) if lab in truth), key=lambda j: -abs(z[j]))
     from scipy.stats import norm
     zz = np.array([z[j] for j in rows])
@@ -103,7 +116,34 @@ def main(argv=None) -> int:
           "without the bias)")
     for j in rows[:12]:
         print(f"  {labels[j]:52s} {100 * (x1[j] - x[j]) / x[j]:+8.3f} %  z {z[j]:+6.2f}")
+    if args.replica is not None:
+        noisy = problem.build_problem(with_noise(trials, args.replica), cfg, base=base, reuse=pb)
+        targets_only = dataclasses.replace(pb, batch=dataclasses.replace(
+            pb.batch, d_meas=noisy.batch.d_meas, t2_meas=noisy.batch.t2_meas))
+        for name, p in (("in the fitted channels only", targets_only), ("also in the feed-forward", noisy)):
+            r = np.asarray(p.evaluate(u)[0])
+            zz = shift(r)[1][rows]
+            print(f"noise (draw {args.replica}) {name:28s}: chi^2 at the truth {float(r @ r):9.1f}; sum of z^2 "
+                  f"{float(zz @ zz):6.1f} over {len(rows)}; |z| > 1.96 for {int(np.sum(np.abs(zz) > 1.96))}")
     return 0
+
+
+def with_noise(trials, seed: int):
+    """The trials with the sensors' white noise (``SensorModel``'s levels) and the encoders' quantisation."""
+    from coexos_id.experiments import sensors
+    spec, rng = sensors.SensorModel(), np.random.default_rng(seed)
+    out = []
+    for tr in trials:
+        c = dict(tr.columns)
+        for k in c:
+            if k.startswith("torque_"):
+                c[k] = c[k] + rng.normal(0.0, spec.torque.noise_sd_nm, c[k].shape)
+            elif k in ("d1_m", "d2_m", "d3_m"):
+                c[k] = c[k] + rng.normal(0.0, spec.draw_wire.noise_sd_m, c[k].shape)
+            elif k.startswith("angle_"):
+                c[k] = sensors.quantize(c[k], spec.encoder.lsb_rad)
+        out.append(dataclasses.replace(tr, columns=c))
+    return out
 
 
 if __name__ == "__main__":
