@@ -24,9 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coexos_id.data import trialio
-from coexos_id.data import cohort
-from coexos_id.data.cohort import stream_columns
+from coexos_id.data import cohort, trialio
 from coexos_id.data.datasets import validate
 from coexos_id.data.manifest import write_manifest
 from coexos_id.data.population import rng_for
@@ -132,7 +130,7 @@ def _write_trial(root: Path, trial: session_plan.SessionTrial, sim, traj, part: 
     info = TrialInfo(id=trial.id, participant=part.id, experiment=trial.experiment, plane_deg=trial.plane_deg,
                      elbow_deg=trial.elbow_deg, locked=trial.locked, strapped=trial.strapped,
                      sample_rate_hz=SAMPLE_RATE_HZ, file=f"trials/{trial.id}.parquet",
-                     streams=types.MappingProxyType({s: StreamInfo(c) for s, c in stream_columns().items()}))
+                     streams=types.MappingProxyType({s: StreamInfo(c) for s, c in cohort.stream_columns().items()}))
     cols = {trialio.TIME: m.time_s}
     for i, jn in enumerate(names.ACTIVE_JOINTS):
         cols[f"angle_{jn}_rad"], cols[f"torque_{jn}_nm"], cols[f"ref_{jn}_rad"] = (
