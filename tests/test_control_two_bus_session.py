@@ -6,6 +6,7 @@ Lock-step on in-process virtual channels: deterministic, no wall-clock bound.
 """
 
 import dataclasses
+import time
 
 import can
 import numpy as np
@@ -66,10 +67,10 @@ def test_two_bus_session_writes_the_trial_a_single_bus_gives(sessions, profiles)
                                 sync_period_s=PERIOD_S).report
     ch = rep["channels"]
     assert ch["syncs"][0] == ch["syncs"][1] == ch["paired"] == len(two.run.log) and ch["unpaired_from"] is None
-    # The drives' streams are lock-step and complete.  The draw-wire module's first TPDOs are not: on SYNC
-    # time the master does not wait for its NMT start, and on a loaded machine (CI, 2026-12-25) it answered
-    # its first SYNCs late (3 samples interpolated).  Its gaps are reported, not bounded here.
-    assert not {k for k in rep["interpolated"] if not k.startswith("draw_wire")}, rep["interpolated"]
+    # every stream complete, the draw-wire module's too: the master waits for its TPDO as for the drives',
+    # and logs each frame before it sees it (a loaded CI run, 2026-12-25, once found 3 of its samples
+    # after the next SYNC in the log, when the loop waited for the drives' alone)
+    assert rep["interpolated"] == {}
     assert rep["truncated_at_s"] is None
     np.testing.assert_allclose(np.diff(t2[trialio.TIME]), PERIOD_S, rtol=1e-9)
     # sample k is cycle first_sync_index + k: the master's feedback of that cycle, joint by joint
@@ -212,3 +213,46 @@ def test_a_candump_log_of_both_interfaces_decodes_like_the_blf(sessions, profile
     imp = canlog.import_can_log(path, profiles[1], on_gap="truncate", sync_period_s=PERIOD_S)
     for k, v in _trial(sessions["two"]).items():
         np.testing.assert_allclose(imp.columns[k], v, rtol=0, atol=1e-12)
+
+
+def test_a_slow_first_bus_reader_still_gives_every_cycle_its_draw_wire_sample(tmp_path, monkeypatch, profiles):
+    """The master's first-bus receive thread held up 0.1 s on every 10th draw-wire TPDO, and the second
+    bus's on every 10th TPDO2 of R5 on its way to the log (a loaded machine, made certain).  The loop
+    waits for the draw-wire's TPDO as for the drives', and a frame is logged before the master sees it:
+    no SYNC of the next cycle reaches the log before them, and the controller reads each cycle's own
+    lengths."""
+    from coexos_id.control import buslog
+
+    draw_id = 0x180 + profiles[1].draw_wire.node_id
+    inner_recv = buslog.LoggingBus._recv_internal
+
+    seen = []
+
+    def slow_recv(self, timeout):
+        msg, filtered = inner_recv(self, timeout)
+        if msg is not None and msg.arbitration_id == draw_id:
+            seen.append(msg)
+            if len(seen) % 10 == 0:
+                time.sleep(0.1)                   # longer than a lock-step cycle takes, loaded or not
+        return msg, filtered
+
+    r5_tpdo2 = 0x280 + profiles[1].joints[4].node_id     # the last frame of a cycle on the second bus
+    inner_tag, tagged = buslog.ChannelTag.on_message_received, []
+
+    def slow_tag(self, msg):                      # R5's TPDO2 on its way to the log, as slowly
+        if msg.arbitration_id == r5_tpdo2:
+            tagged.append(msg)
+            if len(tagged) % 10 == 5:
+                time.sleep(0.1)
+        inner_tag(self, msg)
+
+    monkeypatch.setattr(buslog.LoggingBus, "_recv_internal", slow_recv)
+    monkeypatch.setattr(buslog.ChannelTag, "on_message_received", slow_tag)
+    cfg = SessionConfig(params_path=None, mode="transparent", profile_path=profiles[1], sim=True, realtime=False,
+                        spec=SPEC, duration_s=0.1, out_dir=tmp_path / "slow")
+    res = run_session(cfg)
+    rep = canlog.import_can_log(res.out_dir / "bus.blf", profiles[1], on_gap="truncate",
+                                sync_period_s=PERIOD_S).report
+    assert rep["samples"] > 40 and rep["truncated_at_s"] is None and len(seen) >= rep["samples"]
+    assert rep["interpolated"] == {}
+    assert (res.run.column("fresh") == 1).all()

@@ -60,7 +60,8 @@ class Master:
                             np.zeros(self.n, np.int64), np.full((self.n, 2), -1, np.int64),
                             np.zeros(3, np.int64), -1)
         self._bus_of = bus_layout.joint_buses(profile)
-        self.clock = CycleClock(self._fb.rx_cycle, bus_layout.n_buses(profile))   # SYNC index, TPDOs missing
+        self.clock = CycleClock(self._fb.rx_cycle, bus_layout.n_buses(profile),   # SYNC index, TPDOs missing
+                                others=int(profile.draw_wire is not None))
         self._lock = self.clock.lock
         self.periodic_sync = False                # SYNC from the interface's cyclic task (connect)
         self._sync_running = False
@@ -106,9 +107,9 @@ class Master:
         for b, raw in enumerate(self._raw_buses):
             net = canopen.Network(LoggingBus(raw, on_sent, log_channel=b or None))
             net.NOTIFIER_CYCLE = 0.05             # receive timeout per Notifier turn: a prompt disconnect
-            if self.bus_log is not None:
-                net.listeners.append(ChannelTag(self.bus_log, b or None))
-            net.listeners.append(GuardedListener(self))
+            if self.bus_log is not None:          # logged before canopen's dispatch hands it to the master
+                net.listeners.insert(0, ChannelTag(self.bus_log, b or None))    # (no SYNC the master
+            net.listeners.append(GuardedListener(self))                         # sends on it is logged first)
             self.networks.append(net)
         self.network = self.networks[0]
         for b, net in enumerate(self.networks):   # the loop's cycle is the first channel's SYNC
@@ -240,7 +241,7 @@ class Master:
             def cb(pdo_map) -> None:
                 try:
                     fb.draw_wire_counts[:] = cia402.DRAW_WIRE.unpack_from(pdo_map.data)
-                    fb.draw_wire_cycle = self.clock.cycle
+                    fb.draw_wire_cycle = self.clock.received_other(0)
                 except Exception as e:
                     self._report(Fault.BUS_ERROR, None, f"draw-wire TPDO decode failed: {e!r}")
             return cb
@@ -337,7 +338,7 @@ class Master:
             net.send_message(0x700 + self.profile.bus.master_node_id, bytes([cia402.NMT_OPERATIONAL]))
 
     def wait_feedback(self, timeout_s: float) -> bool:
-        """Wait until every drive's TPDOs of this cycle arrived; ``False`` on timeout."""
+        """Wait until every TPDO of this cycle arrived (the drives' and the draw-wire module's); ``False`` on timeout."""
         return self.clock.wait_feedback(timeout_s)
 
     def snapshot(self) -> Feedback:

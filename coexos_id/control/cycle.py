@@ -29,6 +29,11 @@ Two buses (``bus_layout``): each has its own SYNC.  The loop's cycle is the firs
 stamped with the cycle of its own bus's latest SYNC (the cyclic tasks of the two buses need not be
 in phase, and two receive threads need not deliver in order), and a cycle starts with the TPDOs
 already stamped with it counted in.
+
+A cycle's feedback is every synchronous TPDO of it: the drives' and the draw-wire module's (the
+``others`` of :class:`CycleClock`, on the first bus).  A loop that went on without the module's would,
+in the lock-step simulation, read its lengths one cycle late whenever the first bus's receive thread
+was slower than the second's, and its SYNC would reach the bus log before that TPDO did.
 """
 
 from __future__ import annotations
@@ -43,12 +48,14 @@ class CycleClock:
     """The cycle of the bus, shared by the receive callbacks (Notifier thread), the SYNC observer
     (Notifier or sender thread) and the control loop.  ``lock`` also guards the master's feedback."""
 
-    def __init__(self, rx_cycle, n_buses: int = 1):
-        """``rx_cycle``: the master's (n, 2) cycle stamps of each drive's TPDO1/TPDO2 (-1: never)."""
+    def __init__(self, rx_cycle, n_buses: int = 1, others: int = 0):
+        """``rx_cycle``: the master's (n, 2) cycle stamps of each drive's TPDO1/TPDO2 (-1: never);
+        ``others``: how many more synchronous TPDOs each cycle has on the first bus (the draw-wire module's)."""
         self.lock = threading.Lock()
         self._seen = threading.Condition(self.lock)
         self.event = threading.Event()            # every TPDO of the cycle is in
         self.rx_cycle = rx_cycle
+        self.other_cycle = [-1] * others           # cycle stamp of each other TPDO
         self.cycle = -1                           # SYNC index of the current cycle (the first bus's)
         self.bus_cycles = [-1] * n_buses          # each bus's latest SYNC
         self.missing = 0
@@ -67,7 +74,7 @@ class CycleClock:
                 self.bus_cycles = [self.cycle] * len(self.bus_cycles)
             else:
                 self.bus_cycles[0] = self.cycle
-            self.missing = int((self.rx_cycle != self.cycle).sum())
+            self.missing = int((self.rx_cycle != self.cycle).sum()) + sum(c != self.cycle for c in self.other_cycle)
             self.event.clear()
             if self.missing <= 0:
                 self.event.set()
@@ -86,6 +93,17 @@ class CycleClock:
                 self.missing -= 1
                 if self.missing <= 0:
                     self.event.set()
+
+    def received_other(self, j: int) -> int:
+        """Other TPDO ``j`` (first bus) arrived; returns the cycle it is stamped with."""
+        with self.lock:
+            first = self.other_cycle[j] != self.cycle
+            self.other_cycle[j] = self.cycle
+            if first:
+                self.missing -= 1
+                if self.missing <= 0:
+                    self.event.set()
+            return self.cycle
 
     def wait_sync(self, cycle: int, timeout_s: float) -> int | None:
         """Wait until SYNC ``cycle`` (or a later one) was seen; the latest SYNC's cycle, or ``None``
