@@ -72,11 +72,12 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint.json of run.py")
     ap.add_argument("--cohort", type=Path, default=None, help="as run.py's --cohort")
     ap.add_argument("--timestep", type=float, default=None, help="as run.py's --timestep")
+    ap.add_argument("--recipe", type=Path, default=None, help="as run.py's --recipe")
     args = ap.parse_args(argv)
     if args.cohort is not None:
         bench.DATASET, bench.TRUTH = args.cohort / "dataset", args.cohort / "truth.json"
     from coexos_id import jaxsetup
-    cfg = bench.recipe(args.timestep)
+    cfg = bench.recipe(args.timestep, args.recipe)
     jaxsetup.configure(x64=cfg.x64)
     from coexos_id.data import datasets
     from coexos_id.identify import problem
@@ -103,7 +104,7 @@ def main(argv=None) -> int:
     gap = (x_fit[torque] - x_true[torque]) * 1e3
     print(f"torque delays, fitted - generator's: mean {gap.mean():+.3f} ms, sd {gap.std():.3f}, "
           f"range {gap.min():+.3f} .. {gap.max():+.3f}")
-    for variant, keys in VARIANTS.items():
+    for variant, keys in (VARIANTS if cfg.feedforward else {}).items():    # (a logged reference reads no torque)
         pa = build(trials, dataclasses.replace(cfg, **keys), args.checkpoint) if keys else pb
         chi = []
         for shift in SHIFTS_MS:

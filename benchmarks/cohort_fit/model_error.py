@@ -54,7 +54,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="folder of the noise-free cohort (made if missing)")
     ap.add_argument("--timestep", type=float, default=None, help="the fit's step [s] (default the recipe's)")
     ap.add_argument("--lowpass", type=float, default=None, help="the feed-forward torque's low-pass [Hz] (0: none)")
+    ap.add_argument("--recipe", type=Path, default=None, help="a fit recipe instead of fit/default.toml")
     ap.add_argument("--truth-drives", action="store_true", help="the drives' friction at the generator's values")
+    ap.add_argument("--reference", choices=("measured", "logged"), default=None,
+                    help="the drives' reference (the recipe's drive_reference by default)")
     ap.add_argument("--bias", action="store_true", help="one Gauss-Newton step from the truth: the bias")
     ap.add_argument("--replica", type=int, default=None, metavar="SEED",
                     help="with --bias: the step with sensor noise added, in the targets and in the feed-forward")
@@ -62,9 +65,11 @@ def main(argv=None) -> int:
     cohort = noise_free_cohort(args.out)
     bench.DATASET, bench.TRUTH = cohort / "dataset", cohort / "truth.json"
     from coexos_id import jaxsetup
-    cfg = bench.recipe(args.timestep)
+    cfg = bench.recipe(args.timestep, args.recipe)
     if args.lowpass is not None:
         cfg = dataclasses.replace(cfg, feedforward_torque_lowpass_hz=args.lowpass)
+    if args.reference is not None:
+        cfg = dataclasses.replace(cfg, drive_reference=args.reference)
     jaxsetup.configure(x64=cfg.x64)
     from coexos_id.data import datasets
     from coexos_id.identify import problem
@@ -81,7 +86,8 @@ def main(argv=None) -> int:
     labels, m, n_t = pb.layout.labels(), int(pb.batch.t_meas.shape[1]), len(pb.trials)
     x = at.truth_values(pb, labels)
     u = np.array(to_unconstrained(x, pb.lo, pb.hi))
-    print(f"{cohort}: step {cfg.timestep_s * 1e3:g} ms, feed-forward low-pass {cfg.feedforward_torque_lowpass_hz:g} Hz, "
+    print(f"{cohort}: step {cfg.timestep_s * 1e3:g} ms, reference {cfg.drive_reference}, feed-forward "
+          f"{'low-pass ' + format(cfg.feedforward_torque_lowpass_hz, 'g') + ' Hz' if cfg.feedforward else 'none'}, "
           f"drives' friction {'the truth' if args.truth_drives else 'the fit'}'s")
     r, J, _ = pb.evaluate(u, jacobian="recipe" if args.bias else None)
     r = np.asarray(r)

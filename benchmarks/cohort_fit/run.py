@@ -73,11 +73,12 @@ def mapped_start(checkpoint: Path, labels: list[str], u0: np.ndarray) -> tuple[n
     return u, sum(lab in old for lab in labels)
 
 
-def recipe(timestep_s: float | None = None):
-    """``fit/default.toml``; with ``timestep_s`` its simulation step replaced, the sample interval kept."""
+def recipe(timestep_s: float | None = None, path: Path | None = None):
+    """``fit/default.toml`` (or ``path``); with ``timestep_s`` its simulation step replaced, the sample
+    interval kept."""
     import dataclasses
     from coexos_id.identify.config import FitConfig
-    cfg = FitConfig.load(RECIPE)
+    cfg = FitConfig.load(path or RECIPE)
     if timestep_s is None:
         return cfg
     substeps = round(cfg.timestep_s * cfg.substeps / timestep_s)
@@ -98,6 +99,7 @@ def main(argv=None) -> int:
                          "bundled cohort: another seed, or the same one simulated at another step")
     ap.add_argument("--timestep", type=float, default=None,
                     help="the fit's simulation step [s] instead of the recipe's (e.g. the generator's 0.00025)")
+    ap.add_argument("--recipe", type=Path, default=None, help="a fit recipe instead of fit/default.toml")
     ap.add_argument("--start-from", type=Path, default=None,
                     help="start from this checkpoint of another recipe (the labels both have)")
     args = ap.parse_args(argv)
@@ -105,7 +107,9 @@ def main(argv=None) -> int:
     if args.cohort is not None:
         DATASET, TRUTH = args.cohort / "dataset", args.cohort / "truth.json"
     from coexos_id import jaxsetup
-    cfg = recipe(args.timestep)
+    cfg = recipe(args.timestep, args.recipe)
+    path = (args.recipe or RECIPE).resolve()
+    recipe_name = str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
     if args.max_iterations is not None:
         import dataclasses
         cfg = dataclasses.replace(cfg, max_iterations=args.max_iterations)
@@ -120,7 +124,7 @@ def main(argv=None) -> int:
     noise = {"d_mm": sensors.draw_wire.noise_sd_m * 1e3, "T_nm": sensors.torque.noise_sd_nm}
     trials = problem.raw_trials_from_dataset(datasets.load(DATASET))
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"machine: {describe()}; {len(trials)} trials of {DATASET}; recipe {RECIPE.relative_to(ROOT)}, "
+    print(f"machine: {describe()}; {len(trials)} trials of {DATASET}; recipe {recipe_name}, "
           f"step {cfg.timestep_s * 1e3:g} ms", flush=True)
     t0 = time.perf_counter()
     u_start = None
@@ -132,7 +136,7 @@ def main(argv=None) -> int:
                      u_start=u_start)
     doc = summarise(result, noise)
     doc.update(machine=describe(), elapsed_s=time.perf_counter() - t0, noise_levels=noise,
-               recipe=str(RECIPE.relative_to(ROOT)), timestep_s=cfg.timestep_s, resumed=args.resume, dataset=str(DATASET))
+               recipe=recipe_name, timestep_s=cfg.timestep_s, resumed=args.resume, dataset=str(DATASET))
     rows = doc["parameters"]
     print(f"{result.iterations} iterations, {'converged' if result.converged else 'iteration limit'}, "
           f"{doc['elapsed_s']:.0f} s")

@@ -41,7 +41,8 @@ ANGLES = tuple(f"angle_{j}_rad" for j in names.ACTIVE_JOINTS)
 TORQUES = tuple(f"torque_{j}_nm" for j in names.ACTIVE_JOINTS)
 DISPLACEMENTS = ("d1_m", "d2_m", "d3_m")
 REQUIRED = (TIME,) + ANGLES + TORQUES + DISPLACEMENTS
-OPTIONAL = (("d4_m",) + tuple(f"ref_{j}_rad" for j in names.ACTIVE_JOINTS)
+REFERENCES = tuple(f"ref_{j}_rad" for j in names.ACTIVE_JOINTS)     # the drives' commanded angles
+OPTIONAL = (("d4_m",) + REFERENCES
             + tuple(f"current_{j}_a" for j in names.ACTIVE_JOINTS)
             + tuple(f"force_{c}_{a}_n" for c in names.CUFFS for a in "xyz"))
 COLUMNS = REQUIRED + OPTIONAL

@@ -107,6 +107,10 @@ class FitConfig:
     # CPU, vmap on a GPU)
     max_trial_s: float = _field(60.0, gt=0.0)
     drive_feedforward: bool = True       # drives follow the measured angles (tracking-error feed-forward)
+    drive_reference: str = _field("measured", choices=("measured", "logged"))
+    # "measured": the drives' reference is the measured angles (with drive_feedforward, their tracking error
+    # rebuilt from the measured torque); "logged": the reference the device logged (ref_R*_rad) with the
+    # drives' PD loop and gear friction, as the device ran them (fit/README.md, "The logged reference")
     feedforward_torque_delay: bool = True
     # the feed-forward reads the measured torque advanced by the trial's fitted torque delay (first order:
     # residuals.drive_feedforward_basis); false: as measured, lagging (fit/README.md, "Feed-forward torque")
@@ -138,6 +142,12 @@ class FitConfig:
     # > 1: first a multiple-shooting stage with this many segments per trial (identify/shooting.py), then
     # single shooting from its result; 1: single shooting only
     shooting_iterations: int = _field(8, min=1)  # iterations of that stage at most
+
+    @property
+    def feedforward(self) -> bool:
+        """Whether the drives' reference carries the tracking-error feed-forward rebuilt from the measured
+        torque (``drive_feedforward`` on the measured angles; a logged reference needs none)."""
+        return self.drive_feedforward and self.drive_reference == "measured"
 
     @classmethod
     def load(cls, path: Path | str) -> FitConfig:

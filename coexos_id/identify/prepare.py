@@ -13,8 +13,10 @@ import dataclasses
 
 import jax
 import numpy as np
+from scipy.interpolate import CubicSpline
 from scipy.signal import butter, savgol_filter, sosfiltfilt
 
+from coexos_id.data import trialio
 from coexos_id.identify import residuals
 from coexos_id.identify.config import FitConfig, FitError
 from coexos_id.model import params
@@ -42,7 +44,7 @@ class RawTrial:
 def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Params,
             feedforward: SimConfig | None = None, start_transient_s: float = 0.0,
             torque_tare_nm: np.ndarray | None = None, torque_lowpass_hz: float = 0.0,
-            torque_delay: bool = True) -> tuple[residuals.TrialData, int]:
+            torque_delay: bool = True, logged_reference: bool = False) -> tuple[residuals.TrialData, int]:
     """Measured channels -> reference for the drives and weighted targets (NumPy, unpadded).
 
     ``feedforward``: the fit's simulation settings; with it the drives' reference
@@ -53,6 +55,9 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Para
     ``torque_lowpass_hz`` > 0: that torque through a zero-phase low-pass first (its noise is no torque the
     drive applied either; fit/README.md, "Feed-forward torque"); ``torque_delay``: the basis carries the
     torque's rate, so that the fitted torque delay advances the torque the feed-forward reads.
+    ``logged_reference``: the drives follow the reference the device logged (``ref_R*_rad``, a cubic spline
+    through its samples) with their own PD loop and gear friction, as the device ran them; nothing is
+    rebuilt from the measured angles or torques (``feedforward`` is then ignored).
     Samples before ``start_transient_s`` get zero weight.  Returns ``(trial, simulation steps)``.
     """
     c = raw.columns
@@ -65,16 +70,20 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Para
     n_sim = int(np.floor(t[-1] / sim.dt)) + 1
     n_sim -= n_sim % sim.substeps
     t_sim = np.arange(n_sim) * sim.dt
-    q = np.stack([np.interp(t_sim, t, angles[:, j]) for j in range(5)], axis=1)
-    # The encoders are quantised: smooth before differentiating (window ~50 ms, cubic).
-    win = max(5, int(round(0.05 / sim.dt)) | 1)
-    q_raw = q
-    q = savgol_filter(q_raw, win, 3, axis=0, mode="interp")
-    qd = np.gradient(q, sim.dt, axis=0)
     d = np.stack([c[k] for k in residuals.CHANNELS_D], axis=1)
     tq = np.stack([c[k] for k in residuals.CHANNELS_T], axis=1)
     fixed = raw.fixed_params(base)
     ff_e = ff_ed = None
+    if logged_reference:
+        q, qd = _logged_reference(raw, t, t_sim)
+        feedforward = None
+    else:
+        q = np.stack([np.interp(t_sim, t, angles[:, j]) for j in range(5)], axis=1)
+        # The encoders are quantised: smooth before differentiating (window ~50 ms, cubic).
+        win = max(5, int(round(0.05 / sim.dt)) | 1)
+        q_raw = q
+        q = savgol_filter(q_raw, win, 3, axis=0, mode="interp")
+        qd = np.gradient(q, sim.dt, axis=0)
     if feedforward is not None:
         fixed = without_drive_friction(fixed)
         qdd = savgol_filter(q_raw, win, 3, deriv=2, delta=sim.dt, axis=0, mode="interp")
@@ -93,6 +102,24 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Para
                                d, tq, np.ones_like(d) * weight, np.ones_like(tq) * weight,
                                jax.tree.map(np.asarray, fixed), ff_e, ff_ed,
                                t_end=np.float64((n_sim // sim.substeps - 1) * sim.log_dt)), n_sim
+
+
+def _logged_reference(raw: RawTrial, t: np.ndarray, t_sim: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The drives' logged reference ``ref_R*_rad`` on the simulation grid, and its rate: a cubic spline
+    through the samples (the device's references are smooth: minimum-jerk moves and holds)."""
+    cols = trialio.REFERENCES
+    missing = [k for k in cols if k not in raw.columns]
+    if missing:
+        raise FitError(f"trial {raw.trial_id}: drive_reference = \"logged\" needs the drives' logged reference, "
+                       f"and the trial has no {', '.join(missing)}; log it (coexos-id control does) or fit with "
+                       f"drive_reference = \"measured\"")
+    ref = np.stack([np.asarray(raw.columns[k], float) for k in cols], axis=1)
+    if not np.isfinite(ref).all():
+        row = int(np.flatnonzero(~np.isfinite(ref).all(axis=1))[0])
+        raise FitError(f"trial {raw.trial_id}: the logged reference is not finite at row {row}; "
+                       f"fill or cut the trial, or fit with drive_reference = \"measured\"")
+    spline = CubicSpline(t, ref, axis=0)
+    return spline(t_sim), spline(t_sim, 1)
 
 
 def lowpass(x: np.ndarray, cutoff_hz: float, dt: float) -> np.ndarray:

@@ -47,6 +47,9 @@ def raw_trials_from_dataset(ds) -> list[RawTrial]:
             cols[c] = np.asarray(tr.torques_nm[:, i])
         for i, c in enumerate(trialio.DISPLACEMENTS):
             cols[c] = np.asarray(tr.d_m[:, i])
+        for c in trialio.REFERENCES:                  # the drives' logged reference, where the trial has it
+            if c in tr.optional:
+                cols[c] = np.asarray(tr.optional[c])
         cond = tr.info.condition()
         delays = (tr.info.delay_of("d3_m"), tr.info.delay_of("torque_R2_nm"))
         out.append(RawTrial(tr.info.id, tr.info.participant, cols, np.asarray(cond.lock), np.asarray(cond.strapped),
@@ -173,9 +176,10 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params
     sim_cfg = reuse.sim_config if reuse is not None else default_sim_config()
     _check_recipe(cfg, layout, base, sim)
     tares = [None] * len(trials) if torque_tare_nm is None else list(torque_tare_nm)
-    prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.drive_feedforward else None,
+    prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.feedforward else None,
                         cfg.start_transient_s, tare, cfg.feedforward_torque_lowpass_hz,
-                        cfg.feedforward_torque_delay) for t, tare in zip(trials, tares)]
+                        cfg.feedforward_torque_delay, cfg.drive_reference == "logged")
+                for t, tare in zip(trials, tares)]
     batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
     engine = jacobians.fit_engine(cfg.backend, cfg.jacobian)
     try:
@@ -218,15 +222,17 @@ def _check_recipe(cfg: FitConfig, layout: residuals.FitLayout, base: params.Para
     hidden = [n for n in layout.device_names
               if n.startswith("drives.") and n.endswith(DRIVE_PARAMETERS_BEHIND_SENSOR)]
     left_out = [n for n in hidden if n.endswith(DRIVE_FRICTION_LEFT_OUT)]
-    if left_out and cfg.drive_feedforward:
+    if left_out and cfg.feedforward:
         raise FitError(f"{', '.join(left_out)}: with drive_feedforward the fit's drives carry no gear friction "
                        "(it acts behind the output torque sensors, and the feed-forward supplies what the "
                        "measured motion needed), so these cannot be fitted; drop them from the recipe's "
-                       "`device` list (identifying drive friction needs motor currents)")
-    if hidden and cfg.drive_feedforward:
+                       "`device` list, or simulate the drives from their logged reference (drive_reference = "
+                       "\"logged\"), where their friction is in every simulated channel")
+    if hidden and cfg.feedforward:
         log.warning("%s act between motor and output torque sensor: with drive_feedforward the simulated "
                     "channels do not depend on them (not identifiable; their intervals will say so). "
-                    "Identifying drive friction needs motor currents.", ", ".join(hidden))
+                    "Simulating the drives from their logged reference (drive_reference = \"logged\") "
+                    "identifies them.", ", ".join(hidden))
     fitted = set(layout.device_names) | set(layout.participant_names)
     known = params.to_flat(base)
     for name, sd in cfg.consider:
@@ -234,7 +240,7 @@ def _check_recipe(cfg: FitConfig, layout: residuals.FitLayout, base: params.Para
             raise FitError(f"consider: unknown parameter {name!r} (`coexos-id params --list` lists the names)")
         if name in fitted:
             raise FitError(f"consider: {name} is fitted; only parameters held fixed can be considered")
-        if name.startswith("drives."):
+        if name.startswith("drives.") and cfg.feedforward:
             raise FitError(f"consider: {name}: the drives' parameters enter the feed-forward built before the "
                            "fit and cannot be considered")
         if not sd > 0:

@@ -210,7 +210,7 @@ def feedforward_tare(pb: FitProblem, cfg: FitConfig, u: np.ndarray) -> np.ndarra
     biases in the data the truth's cost was 190 above the noise (6,720 residuals); with the offsets of
     the first stage out of the feed-forward, 21 (fit/README.md, "Sensor errors").
     """
-    if not (cfg.torque_offsets and cfg.drive_feedforward):
+    if not (cfg.torque_offsets and cfg.feedforward):
         return None
     offsets = pb.sensor_errors(u)[1]
     return offsets if np.max(np.abs(offsets)) >= 0.1 * cfg.torque_noise_nm else None
