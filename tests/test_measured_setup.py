@@ -113,6 +113,9 @@ def test_every_recipe_sets_up_on_the_bundled_dataset(recipe, prior, capsys):
         cfg = FitConfig.load(ROOT / "fit" / recipe)
         assert cfg.measured and all(f"  {n}\n" in out for n, _ in cfg.measured)
         assert cfg.estimate_displacement_noise and cfg.estimate_torque_noise     # from the residuals
+        assert "the drives follow their logged reference;" in out and "  drives.R2.coulomb_nm\n" in out
+    else:
+        assert "the drives follow the measured angles with the feed-forward" in out
 
 
 def test_the_cohort_recipe_fits_or_measures_everything_the_population_varies():

@@ -103,7 +103,9 @@ def _check_only(trials, cfg, prior, prior_std) -> int:
     lay = pb.layout
     print(f"fit --check: {len(trials)} trial(s) of {len(lay.participants)} participant(s); {lay.size} unknowns "
           f"({len(lay.device_names)} device, {len(lay.participant_names)} per participant, the rest per trial); "
-          f"engine {pb.engine}, Jacobian {pb.jacobian_mode}, step {cfg.timestep_s * 1e3:g} ms; nothing was run")
+          f"engine {pb.engine}, Jacobian {pb.jacobian_mode}, step {cfg.timestep_s * 1e3:g} ms; the drives follow "
+          f"{'their logged reference' if cfg.drive_reference == 'logged' else 'the measured angles'}"
+          f"{' with the feed-forward' if cfg.feedforward else ''}; nothing was run")
     for name in lay.device_names + lay.participant_names:
         print(f"  {name}")
     return 0
