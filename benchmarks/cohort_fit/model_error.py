@@ -86,9 +86,13 @@ def main(argv=None) -> int:
     labels, m, n_t = pb.layout.labels(), int(pb.batch.t_meas.shape[1]), len(pb.trials)
     x = at.truth_values(pb, labels)
     u = np.array(to_unconstrained(x, pb.lo, pb.hi))
-    print(f"{cohort}: step {cfg.timestep_s * 1e3:g} ms, reference {cfg.drive_reference}, feed-forward "
-          f"{'low-pass ' + format(cfg.feedforward_torque_lowpass_hz, 'g') + ' Hz' if cfg.feedforward else 'none'}, "
-          f"drives' friction {'the truth' if args.truth_drives else 'the fit'}'s")
+    if any(n.startswith("drives.") and n.endswith("coulomb_nm") for n in labels):
+        drives = "fitted (here at the truth)"
+    else:
+        drives = "the truth's" if args.truth_drives else "the fit's"
+    ff = f"low-pass {cfg.feedforward_torque_lowpass_hz:g} Hz" if cfg.feedforward else "none"
+    print(f"{cohort}: step {cfg.timestep_s * 1e3:g} ms, reference {cfg.drive_reference}, feed-forward {ff}, "
+          f"drives' friction {drives}")
     r, J, _ = pb.evaluate(u, jacobian="recipe" if args.bias else None)
     r = np.asarray(r)
     R = at.by_channel(r[: n_t * 8 * m].reshape(n_t, -1), m) ** 2

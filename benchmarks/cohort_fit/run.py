@@ -23,6 +23,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine_info import describe  # noqa: E402
 DATASET = ROOT / "datasets" / "bundled" / "dataset"
 TRUTH = ROOT / "datasets" / "bundled" / "truth.json"
@@ -100,6 +101,9 @@ def main(argv=None) -> int:
     ap.add_argument("--timestep", type=float, default=None,
                     help="the fit's simulation step [s] instead of the recipe's (e.g. the generator's 0.00025)")
     ap.add_argument("--recipe", type=Path, default=None, help="a fit recipe instead of fit/default.toml")
+    ap.add_argument("--start-at-truth", action="store_true",
+                    help="start at the generator's truth (every unknown the truth has, the channel delays too): "
+                         "what the intervals cover when no other basin is nearer")
     ap.add_argument("--start-from", type=Path, default=None,
                     help="start from this checkpoint of another recipe (the labels both have)")
     args = ap.parse_args(argv)
@@ -128,10 +132,19 @@ def main(argv=None) -> int:
           f"step {cfg.timestep_s * 1e3:g} ms", flush=True)
     t0 = time.perf_counter()
     u_start = None
-    if args.start_from is not None and not args.resume:
+    if args.start_at_truth and args.start_from is not None:
+        raise SystemExit("--start-at-truth or --start-from, not both")
+    if (args.start_from is not None or args.start_at_truth) and not args.resume:
         pb = problem.build_problem(trials, cfg)
-        u_start, n = mapped_start(args.start_from, pb.layout.labels(), pb.u0)
-        print(f"start: {n} of {u_start.size} unknowns from {args.start_from}", flush=True)
+        if args.start_at_truth:
+            import at_truth
+            from coexos_id.identify.residuals import to_unconstrained
+            at_truth.bench.DATASET, at_truth.bench.TRUTH = DATASET, TRUTH     # its `run` is another copy of this
+            u_start = np.array(to_unconstrained(at_truth.truth_values(pb, pb.layout.labels()), pb.lo, pb.hi))
+            print(f"start: the generator's truth ({TRUTH})", flush=True)
+        else:
+            u_start, n = mapped_start(args.start_from, pb.layout.labels(), pb.u0)
+            print(f"start: {n} of {u_start.size} unknowns from {args.start_from}", flush=True)
     result = run_fit(trials, cfg, checkpoint=args.out / "checkpoint.json", resume=args.resume, progress=False,
                      u_start=u_start)
     doc = summarise(result, noise)
