@@ -111,8 +111,8 @@ def _logged_reference(raw: RawTrial, t: np.ndarray, t_sim: np.ndarray) -> tuple[
     missing = [k for k in cols if k not in raw.columns]
     if missing:
         raise FitError(f"trial {raw.trial_id}: drive_reference = \"logged\" needs the drives' logged reference, "
-                       f"and the trial has no {', '.join(missing)}; log it (coexos-id control does) or fit with "
-                       f"drive_reference = \"measured\"")
+                       f"and the trial has no {', '.join(missing)}; fit such trials with drive_reference = "
+                       f"\"measured\" (the drives rebuilt from the measured angles and torques)")
     ref = np.stack([np.asarray(raw.columns[k], float) for k in cols], axis=1)
     if not np.isfinite(ref).all():
         row = int(np.flatnonzero(~np.isfinite(ref).all(axis=1))[0])
