@@ -54,7 +54,7 @@ def by_channel(r_t: np.ndarray, m: int) -> np.ndarray:
     return np.concatenate([r_t[:, :3 * m].reshape(-1, m, 3), r_t[:, 3 * m:].reshape(-1, m, 5)], axis=2)
 
 
-VARIANTS = {"the recipe's feed-forward": {},
+VARIANTS = {"the recipe": {},
             "feed-forward from the torque as measured (sessions 1-15)": {"feedforward_torque_delay": False,
                                                                          "feedforward_torque_lowpass_hz": 0.0}}
 
@@ -104,7 +104,9 @@ def main(argv=None) -> int:
     gap = (x_fit[torque] - x_true[torque]) * 1e3
     print(f"torque delays, fitted - generator's: mean {gap.mean():+.3f} ms, sd {gap.std():.3f}, "
           f"range {gap.min():+.3f} .. {gap.max():+.3f}")
-    for variant, keys in (VARIANTS if cfg.feedforward else {}).items():    # (a logged reference reads no torque)
+    for variant, keys in VARIANTS.items():
+        if keys and not cfg.feedforward:          # a logged reference reads no torque: the recipe's only
+            continue
         pa = build(trials, dataclasses.replace(cfg, **keys), args.checkpoint) if keys else pb
         chi = []
         for shift in SHIFTS_MS:
