@@ -10,20 +10,17 @@ reference, or with a gap in it, is refused by name.
 from __future__ import annotations
 
 import dataclasses
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from test_sensor_errors import NOISE_D, NOISE_T, dataset_at_truth
 
-from coexos_id.data import cohort, datasets, population
+from coexos_id.data import cohort, population
 from coexos_id.experiments import sensors
 from coexos_id.identify import problem
 from coexos_id.identify.config import FitConfig, FitError
 from coexos_id.identify.prepare import prepare
-from coexos_id.identify.residuals import to_physical, to_unconstrained
 
-ROOT = Path(__file__).resolve().parent.parent
 STEP_S = 0.00025                  # the generator's
 SHORT = dict(protocol=(cohort.TrialPlan("I_p90", "I", plane_deg=90.0),
                        cohort.TrialPlan("IV_released", "IV", released=True)),
@@ -32,32 +29,21 @@ SHORT = dict(protocol=(cohort.TrialPlan("I_p90", "I", plane_deg=90.0),
 
 @pytest.fixture(scope="module")
 def ideal(tmp_path_factory):
+    """P01's trials of a noise-free cohort at the generator's truth (parameters, set-up, channel delays)."""
     cfg = cohort.CohortConfig(participants=1, seed=5, timestep_s=STEP_S, sensors=sensors.SensorModel.ideal(),
                               measurement=population.MeasurementError.exact(), **SHORT)
     res = cohort.simulate_cohort(cfg, tmp_path_factory.mktemp("ideal"))
-    return problem.raw_trials_from_dataset(datasets.load(res.dataset)), json.loads(res.truth.read_text())
+    return dataset_at_truth(res.dataset, res.truth, "P01")[:2]
 
 
 def _at_truth(trials, truth, reference: str) -> np.ndarray:
-    """The weighted residuals of ``fit/default.toml`` (at the generator's step) at the generator's truth."""
-    recipe = FitConfig.load(ROOT / "fit" / "default.toml")
-    device = recipe.device if reference == "logged" else tuple(n for n in recipe.device if not n.startswith("drives.*"))
-    cfg = dataclasses.replace(recipe, timestep_s=STEP_S, substeps=round(recipe.timestep_s * recipe.substeps / STEP_S),
-                              drive_reference=reference, device=device, prior_relative_std=0.0)
-    pb = problem.build_problem(trials, cfg)
-    dev = {n: e["value"] for n, e in truth["device"]["parameters"].items()}
-    x = np.array(to_physical(pb.u0, pb.lo, pb.hi))
-    for j, lab in enumerate(pb.layout.labels()):
-        owner, name = lab.split("/", 1) if "/" in lab else (None, lab)
-        if owner is None:
-            x[j] = dev[name]
-        elif name.startswith("offset."):
-            delays = truth["trials"][owner]["delays_s"]
-            x[j] = delays["draw_wire" if name == "offset.draw_wire_s" else "torque"]
-        else:
-            x[j] = truth["participants"][owner]["parameters"][name]["value"]
-    n_data = len(pb.trials) * 8 * int(pb.batch.t_meas.shape[1])
-    return np.asarray(pb.evaluate(np.array(to_unconstrained(x, pb.lo, pb.hi)))[0])[:n_data]
+    """The weighted residuals at the truth, at the generator's step (the channel delays fitted, starting
+    at the generator's; the torque offsets profiled)."""
+    cfg = FitConfig(device=("sliders.P3.stiffness_n_per_m",), participant=("shoulder.l0_m",), fit_offsets=True,
+                    displacement_noise_m=NOISE_D, torque_noise_nm=NOISE_T, timestep_s=STEP_S, substeps=40,
+                    drive_reference=reference)
+    pb = problem.build_problem(trials, cfg, base=truth)
+    return np.asarray(pb.evaluate(pb.u0)[2]).ravel()
 
 
 def test_the_logged_reference_reproduces_the_generator_at_its_truth(ideal):

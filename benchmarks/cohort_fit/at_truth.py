@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -32,21 +31,6 @@ import run as bench  # noqa: E402
 
 SHIFTS_MS = (-2.0, -1.5, -1.0, -0.5, 0.0, 0.5)
 CHANNELS = ("d1", "d2", "d3", "T1", "T2", "T3", "T4", "T5")
-
-
-def truth_values(pb, labels: list[str]) -> np.ndarray:
-    """The fit's physical values with every parameter and channel delay that the generator has at its value."""
-    from coexos_id.identify.residuals import to_physical
-    doc = json.loads(bench.TRUTH.read_text())
-    truth = bench.truth_by_label(labels)
-    x = np.array(to_physical(pb.u0, pb.lo, pb.hi))
-    for j, lab in enumerate(labels):
-        if lab in truth:
-            x[j] = truth[lab]
-        elif "/offset." in lab:
-            trial, name = lab.split("/offset.")
-            x[j] = doc["trials"][trial]["delays_s"]["draw_wire" if name == "draw_wire_s" else "torque"]
-    return x
 
 
 def by_channel(r_t: np.ndarray, m: int) -> np.ndarray:
@@ -85,7 +69,7 @@ def main(argv=None) -> int:
     trials = problem.raw_trials_from_dataset(datasets.load(bench.DATASET))
     pb = build(trials, cfg, args.checkpoint)
     labels, m = pb.layout.labels(), int(pb.batch.t_meas.shape[1])
-    x_fit, x_true = np.array(to_physical(pb.u0, pb.lo, pb.hi)), truth_values(pb, labels)
+    x_fit, x_true = np.array(to_physical(pb.u0, pb.lo, pb.hi)), bench.truth_values(pb, labels)
     F = by_channel(pb.evaluate(pb.u0)[2], m)
     T = by_channel(pb.evaluate(np.array(to_unconstrained(x_true, pb.lo, pb.hi)))[2], m)
     d = (T ** 2 - F ** 2).sum(axis=1)

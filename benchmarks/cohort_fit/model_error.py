@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     trials = problem.raw_trials_from_dataset(datasets.load(bench.DATASET))
     pb = problem.build_problem(trials, cfg, base=base)
     labels, m, n_t = pb.layout.labels(), int(pb.batch.t_meas.shape[1]), len(pb.trials)
-    x = at.truth_values(pb, labels)
+    x = bench.truth_values(pb, labels)
     u = np.array(to_unconstrained(x, pb.lo, pb.hi))
     if any(n.startswith("drives.") and n.endswith("coulomb_nm") for n in labels):
         drives = "fitted (here at the truth)"

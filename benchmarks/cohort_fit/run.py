@@ -23,7 +23,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine_info import describe  # noqa: E402
 DATASET = ROOT / "datasets" / "bundled" / "dataset"
 TRUTH = ROOT / "datasets" / "bundled" / "truth.json"
@@ -43,6 +42,21 @@ def truth_by_label(labels: list[str]) -> dict[str, float]:
         if name in table:
             out[lab] = table[name]
     return out
+
+
+def truth_values(pb, labels: list[str]) -> np.ndarray:
+    """The fit's physical values with every parameter and channel delay that the generator has at its value."""
+    from coexos_id.identify.residuals import to_physical
+    doc = json.loads(TRUTH.read_text())
+    truth = truth_by_label(labels)
+    x = np.array(to_physical(pb.u0, pb.lo, pb.hi))
+    for j, lab in enumerate(labels):
+        if lab in truth:
+            x[j] = truth[lab]
+        elif "/offset." in lab:
+            trial, name = lab.split("/offset.")
+            x[j] = doc["trials"][trial]["delays_s"]["draw_wire" if name == "draw_wire_s" else "torque"]
+    return x
 
 
 def summarise(result, noise: dict[str, float]) -> dict:
@@ -137,10 +151,8 @@ def main(argv=None) -> int:
     if (args.start_from is not None or args.start_at_truth) and not args.resume:
         pb = problem.build_problem(trials, cfg)
         if args.start_at_truth:
-            import at_truth
             from coexos_id.identify.residuals import to_unconstrained
-            at_truth.bench.DATASET, at_truth.bench.TRUTH = DATASET, TRUTH     # its `run` is another copy of this
-            u_start = np.array(to_unconstrained(at_truth.truth_values(pb, pb.layout.labels()), pb.lo, pb.hi))
+            u_start = np.array(to_unconstrained(truth_values(pb, pb.layout.labels()), pb.lo, pb.hi))
             print(f"start: the generator's truth ({TRUTH})", flush=True)
         else:
             u_start, n = mapped_start(args.start_from, pb.layout.labels(), pb.u0)

@@ -90,20 +90,21 @@ class CycleClock:
             first = self.rx_cycle[i, k] != stamp
             self.rx_cycle[i, k] = stamp
             if first and stamp == self.cycle:
-                self.missing -= 1
-                if self.missing <= 0:
-                    self.event.set()
+                self._one_in()
 
     def received_other(self, j: int) -> int:
         """Other TPDO ``j`` (first bus) arrived; returns the cycle it is stamped with."""
         with self.lock:
-            first = self.other_cycle[j] != self.cycle
-            self.other_cycle[j] = self.cycle
-            if first:
-                self.missing -= 1
-                if self.missing <= 0:
-                    self.event.set()
+            if self.other_cycle[j] != self.cycle:
+                self.other_cycle[j] = self.cycle
+                self._one_in()
             return self.cycle
+
+    def _one_in(self) -> None:
+        """One more of the current cycle's TPDOs is in (``lock`` held); the event when it was the last."""
+        self.missing -= 1
+        if self.missing <= 0:
+            self.event.set()
 
     def wait_sync(self, cycle: int, timeout_s: float) -> int | None:
         """Wait until SYNC ``cycle`` (or a later one) was seen; the latest SYNC's cycle, or ``None``
