@@ -76,3 +76,24 @@ def test_a_pattern_move_never_raises_the_cost():
     r = evaluate(u, False)[0]
     u_p, r_p, cost_p, t = optimize.pattern_move(evaluate, u, r, 0.0, np.array([0.3, -0.2]))
     assert t == 0 and cost_p == 0.0 and np.array_equal(u_p, u)
+
+
+def test_steps_that_repeat_the_refused_one_are_not_tries():
+    """After a run of accepted steps lambda sits at its floor; where the next Gauss-Newton step overshoots,
+    the damped steps differ from it only once lambda reaches the curvature's scale.  r = atan(10 u) from
+    u = 1: the undamped step lands at -13.8 (a higher cost) and only lambda > 6.4 helps, 17 raisings
+    away from 1e-9.  Counting the raisings that repeat the refused step as tries stopped the fit there,
+    "converged" (seed 2020's cohort fit, its cost still falling 43 an iteration); counted by the steps
+    it evaluates, the loop goes on to the optimum u = 0 within its 10 tries an iteration."""
+    evaluated = []
+
+    def evaluate(u, with_jacobian):
+        evaluated.append(float(u[0]))
+        return np.arctan(10 * u), (np.diag(10 / (1 + 100 * u ** 2)) if with_jacobian else None), None
+    u0 = np.array([1.0])
+    r, J, _ = evaluate(u0, True)
+    st = optimize.levenberg_marquardt(evaluate, u0, r, J, None, optimize.LMOptions(50, tolerance=1e-12), lam=1e-9)
+    assert len(st.history) > 1 and st.history[1] < st.history[0], st.stop     # the first iteration found a step
+    assert abs(st.u[0]) < 1e-6 and st.converged
+    tries = next(k for k, u in enumerate(evaluated[1:], 1) if abs(u) < 1)     # the first iteration's
+    assert tries <= 10 and len(set(evaluated[1:tries + 1])) == tries        # every evaluation a distinct step

@@ -26,6 +26,7 @@ log = logging.getLogger(__package__)        # "coexos_id.identify"
 
 OPTAX_PATIENCE = 50         # iterations without a gain of `tolerance` after which an optax fit stops
 LAMBDA_UP, LAMBDA_DOWN, LAMBDA_MIN = 4.0, 3.0, 1e-9
+LAMBDA_MAX = 1e12           # a damping above it moves nothing that a float64 step can hold
 
 
 def lm_step(J: np.ndarray, r: np.ndarray, lam: float) -> np.ndarray:
@@ -58,8 +59,9 @@ class LMOptions:
     """Settings of :func:`levenberg_marquardt`.
 
     Each iteration tries ``lm_step(J, r, lam)``, raising lambda x4 until the cost falls (``tries``
-    times at most, and only while the linear model of the step predicts a fall of at least
-    ``tolerance`` of the cost; a step within 1 % of the one just refused is not evaluated again), and
+    evaluated steps at most, and only while the linear model of the step predicts a fall of at least
+    ``tolerance`` of the cost; a step within 1 % of the one just refused is not evaluated again and
+    is not a try), and
     lowers it /3 (not below 1e-9) after an accepted step.  ``max_step`` > 0 is a trust region in
     unconstrained units: a step whose largest entry among the first ``clipped`` (None: all) exceeds it
     is damped until it does not (``trusted_step``), and scaled down if it still does.  Stops when the
@@ -264,15 +266,20 @@ def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, 
     (``st.J``, ``st.n_fd``, ``st.lam`` are updated in place).
     """
     for attempt in range(2):
-        refused = None
+        refused, tried = None, 0
         JtJ, g = st.J.T @ st.J, st.J.T @ st.r
-        for _ in range(options.tries):
+        while tried < options.tries and st.lam < LAMBDA_MAX:
             du = options.trusted_step(JtJ, g, st.lam)
             if cost - 0.5 * float(np.sum((st.r + st.J @ du) ** 2)) < options.tolerance * cost:
                 break       # even the linear model gains less than the tolerance: larger lambdas gain less
             if refused is not None and np.max(np.abs(du - refused)) < 1e-2 * np.max(np.abs(refused)):
-                st.lam *= LAMBDA_UP     # the same step as the one just refused (``max_step`` still binds)
+                # The same step as the one just refused (lambda still far below the curvature, or
+                # ``max_step`` binding): not a try.  After a run of accepted steps lambda sits near its
+                # floor, and counting these spent the tries before the steps differed: a fit stopped,
+                # "converged", without a step of the curvature's scale evaluated (tests/test_optimize.py).
+                st.lam *= LAMBDA_UP
                 continue
+            tried += 1
             r_new = evaluate(st.u + du, False)[0]
             cost_new = cost_of(r_new)
             if cost_new < cost:
