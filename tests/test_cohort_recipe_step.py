@@ -7,10 +7,12 @@ carries a one-sample spike of the simulated R2 torque (3.86 s, 0.57 N*m) that a 
 (unconstrained units) in an unrelated parameter turns off: the 0.5 ms cost along such a line jumps by
 about 60 between neighbours, so central differences and every damped step see a different cost.  At the
 recipe's step the same lines are smooth: a cubic through nine points holds them within 2 (a Delta chi^2 of 4).
+The trial's cost here is its weighted residuals and the recipe's prior rows, as the fit's objective.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -34,8 +36,10 @@ def trial(tmp_path_factory):
     from coexos_id.data import datasets
     out = tmp_path_factory.mktemp("c2020")
     assert cli.main(["simulate-cohort", "--participants", "3", "--seed", "2020", "--protocol", "short",
-                     "--out", str(out)]) == 0
-    return [t for t in problem.raw_trials_from_dataset(datasets.load(out / "dataset")) if t.trial_id == TRIAL]
+                     "--backend", "native", "--out", str(out)]) == 0
+    trials = [t for t in problem.raw_trials_from_dataset(datasets.load(out / "dataset")) if t.trial_id == TRIAL]
+    assert len(trials) == 1
+    return trials
 
 
 def line_roughness(trials, cfg: FitConfig) -> dict[str, float]:
@@ -61,6 +65,9 @@ def line_roughness(trials, cfg: FitConfig) -> dict[str, float]:
 
 
 def test_the_cohort_recipe_step_gives_a_smooth_cost_where_half_its_resolution_did_not(trial):
-    cfg = FitConfig.load(ROOT / "fit" / "default.toml")
+    cfg = dataclasses.replace(FitConfig.load(ROOT / "fit" / "default.toml"), backend="native")
     rough = line_roughness(trial, cfg)
     assert max(rough.values()) < 2.0, (cfg.timestep_s, rough)
+    # the point is still the one that stalled: at 0.5 ms its lines jump (17.1 and 47.5 when it was found)
+    coarse = line_roughness(trial, dataclasses.replace(cfg, timestep_s=0.0005, substeps=20))
+    assert max(coarse.values()) > 10.0, coarse

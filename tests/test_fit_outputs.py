@@ -240,3 +240,26 @@ def test_cli_resume_refuses_a_damaged_checkpoint(tmp_path, capsys):
         assert cli.main(["fit", str(ROOT / "datasets" / "examples"), "--out", str(out), "--resume"]) == 2
         err = capsys.readouterr().err
         assert words in err and "drop --resume" in err and len(err.strip().splitlines()) == 1
+
+
+def test_resume_refuses_a_checkpoint_of_another_step_or_a_lambda_that_is_not_positive(tmp_path):
+    """A checkpoint records the step it was made at: resumed under a recipe of another step (the cohort recipe
+    went from 0.5 to 0.25 ms in session 20) its costs would be another model's.  Its lambda must be a positive
+    number.  A checkpoint without a step (made before session 20) resumes as before."""
+    from types import SimpleNamespace
+
+    from coexos_id.identify.run import start_or_resume
+    pb = SimpleNamespace(layout=SimpleNamespace(labels=lambda: ["a", "b"]), u0=np.zeros(2))
+    cfg = FitConfig(timestep_s=0.00025, substeps=40)
+    path = tmp_path / "checkpoint.json"
+    doc = {"labels": ["a", "b"], "u": [0.1, 0.2], "lambda": 1e-3, "history": [5.0, 4.0], "iteration": 1}
+    for extra, words in (({"timestep_s": 0.0005}, "made at a step of 0.0005 s and the recipe simulates at 0.00025 s"),
+                         ({"lambda": 0.0}, "lambda = 0.0 is not a positive number"),
+                         ({"lambda": None}, "lambda = None is not a positive number")):
+        path.write_text(json.dumps({**doc, **extra}))
+        with pytest.raises(FitError, match=words):
+            start_or_resume(pb, cfg, path, resume=True)
+    for extra in ({}, {"timestep_s": 0.00025}):
+        path.write_text(json.dumps({**doc, **extra}))
+        start = start_or_resume(pb, cfg, path, resume=True)
+        assert start.iteration == 1 and list(start.u) == [0.1, 0.2]

@@ -83,8 +83,8 @@ def test_steps_that_repeat_the_refused_one_are_not_tries():
     the damped steps differ from it only once lambda reaches the curvature's scale.  r = atan(10 u) from
     u = 1: the undamped step lands at -13.8 (a higher cost) and only lambda > 6.4 helps, 17 raisings
     away from 1e-9.  Counting the raisings that repeat the refused step as tries stopped the fit there,
-    "converged" (seed 2020's cohort fit, its cost still falling 43 an iteration); counted by the steps
-    it evaluates, the loop goes on to the optimum u = 0 within its 10 tries an iteration."""
+    "converged", one step evaluated; counted by the steps it evaluates, the loop goes on to the optimum
+    u = 0 within its 10 tries an iteration.  A lambda of 0 (a damaged checkpoint's) starts at the floor."""
     evaluated = []
 
     def evaluate(u, with_jacobian):
@@ -97,3 +97,5 @@ def test_steps_that_repeat_the_refused_one_are_not_tries():
     assert abs(st.u[0]) < 1e-6 and st.converged
     tries = next(k for k, u in enumerate(evaluated[1:], 1) if abs(u) < 1)     # the first iteration's
     assert tries <= 10 and len(set(evaluated[1:tries + 1])) == tries        # every evaluation a distinct step
+    st0 = optimize.levenberg_marquardt(evaluate, u0, r, J, None, optimize.LMOptions(50, tolerance=1e-12), lam=0.0)
+    assert abs(st0.u[0]) < 1e-6 and st0.converged

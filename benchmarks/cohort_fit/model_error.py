@@ -14,7 +14,7 @@ added (one draw), once in the fitted channels only and once also in what the dri
 the sum of z^2 over the parameters (about their number, plus the bias's, if the intervals count all the
 noise) tells how much the noise that enters the simulation as an input adds.
 
-    .venv/bin/python benchmarks/cohort_fit/model_error.py --out /tmp/ideal              # ~1 min on 2 cores
+    .venv/bin/python benchmarks/cohort_fit/model_error.py --out /tmp/ideal              # ~1 min on 2 cores at 0.5 ms (the recipe is at 0.25 ms since session 20: ~2x)
     .venv/bin/python benchmarks/cohort_fit/model_error.py --out /tmp/ideal --bias       # + ~4 min
     .venv/bin/python benchmarks/cohort_fit/model_error.py --out /tmp/ideal --bias --replica 1  # + ~2 min
     .venv/bin/python benchmarks/cohort_fit/model_error.py --out /tmp/ideal --lowpass 0 --timestep 0.00025

@@ -1,6 +1,6 @@
 """The bundled cohort fitted with ``fit/default.toml`` to convergence (issue 20).
 
-Device and every participant fitted at once (141 unknowns, 18 trials), the torque offsets and
+Device and every participant fitted at once (186 unknowns, 18 trials), the torque offsets and
 draw-wire gains profiled.  Printed and written (``--json``): the iterations and why the fit stopped,
 the residual RMS per channel against the sensors' noise levels (``experiments/sensors.py``), the
 chi-square check, and every fitted value against the generator's truth (``datasets/bundled/truth.json``)
@@ -113,7 +113,8 @@ def main(argv=None) -> int:
                     help="a folder of `coexos-id simulate-cohort` (DIR/dataset, DIR/truth.json) instead of the "
                          "bundled cohort: another seed, or the same one simulated at another step")
     ap.add_argument("--timestep", type=float, default=None,
-                    help="the fit's simulation step [s] instead of the recipe's (e.g. the generator's 0.00025)")
+                    help="the fit's simulation step [s] instead of the recipe's (e.g. 0.0005: twice as fast, "
+                         "a first pass before the recipe's 0.25 ms)")
     ap.add_argument("--recipe", type=Path, default=None, help="a fit recipe instead of fit/default.toml")
     ap.add_argument("--start-at-truth", action="store_true",
                     help="start at the generator's truth (every unknown the truth has, the channel delays too): "

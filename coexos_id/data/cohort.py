@@ -106,7 +106,8 @@ class CohortConfig:
     side: str = "right"             # the paper strapped the right arm of every participant
     # The simulation's step (1 ms divided by a whole number; it logs at 1 kHz whatever the step).  0.25 ms: at 1 ms
     # the drives' torque where a ramp starts or stops is up to 2.5 sigma of the torque noise off the converged
-    # value (datasets/README.md, "Simulation"); the truth must be finer than any fit's step (fit: 0.5 ms).
+    # value (datasets/README.md, "Simulation").  The truth should be finer than a fit's step; the cohort recipe
+    # (fit/default.toml) is at 0.25 ms too since session 20: give 0.000125 to test it as real data would.
     timestep_s: float = 0.00025
     sensors: sensors.SensorModel = sensors.SensorModel()
     measurement: MeasurementError = MeasurementError()

@@ -115,6 +115,15 @@ def start_or_resume(pb: FitProblem, cfg: FitConfig, checkpoint: Path | None, res
     ck = json.loads(checkpoint.read_text())
     if ck.get("labels") != pb.layout.labels():
         raise FitError(f"{checkpoint}: the checkpoint belongs to a different problem; delete it or drop --resume")
+    made_at = ck.get("timestep_s", cfg.timestep_s)       # checkpoints before session 20 did not record it
+    if not (isinstance(made_at, (int, float)) and math.isclose(made_at, cfg.timestep_s, rel_tol=1e-9)):
+        raise FitError(f"{checkpoint}: the checkpoint was made at a step of {made_at} s and the recipe simulates at "
+                       f"{cfg.timestep_s:g} s, so its costs are of another model; resume with the recipe it was made "
+                       "with, or delete it to start again")
+    lam = ck.get("lambda")
+    if not (isinstance(lam, (int, float)) and math.isfinite(lam) and lam > 0):
+        raise FitError(f"{checkpoint}: lambda = {lam!r} is not a positive number; delete it to start again, "
+                       "or drop --resume")
     log.info("resuming from iteration %d (cost %.6g)", ck["iteration"], ck["history"][-1])
     return Start(np.array(ck["u"]), ck["lambda"], ck["history"], ck["iteration"])
 
@@ -147,7 +156,8 @@ def optimise(pb: FitProblem, cfg: FitConfig, start: Start, checkpoint: Path | No
     def save(u, lam, history, iteration):
         if checkpoint is not None:
             fileio.write_json_atomic(checkpoint, {"labels": labels, "u": u.tolist(), "lambda": lam,
-                                                  "history": history, "iteration": iteration})
+                                                  "history": history, "iteration": iteration,
+                                                  "timestep_s": cfg.timestep_s})
 
     if cfg.optimizer != "levenberg-marquardt":
         def on_optax_step(st):

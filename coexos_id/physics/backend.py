@@ -101,8 +101,9 @@ def default_threads(lanes: int) -> int:
 
 
 # What one batch of native lanes may hold at once: mujoco.rollout returns the full state after every
-# physics step (54 numbers at the fit's 0.5 ms), so a cohort Jacobian of 1,836 lanes x 16,500 steps
-# asked for 20 GB in one call (measured: the bundled cohort under fit/default.toml, 2026-12-24).
+# physics step (54 numbers), so a cohort Jacobian of 1,836 lanes x 16,500 steps (0.5 ms) asked for
+# 20 GB in one call (measured: the bundled cohort under fit/default.toml, 2026-12-24; at its 0.25 ms since
+# session 20, twice the steps).
 # Lanes run in batches of at most this many bytes of states, sensors and controls; only the log rows are kept.
 LANE_BATCH_BYTES = 1 << 30
 
