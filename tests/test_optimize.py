@@ -84,7 +84,7 @@ def test_steps_that_repeat_the_refused_one_are_not_tries():
     u = 1: the undamped step lands at -13.8 (a higher cost) and only lambda > 6.4 helps, 17 raisings
     away from 1e-9.  Counting the raisings that repeat the refused step as tries stopped the fit there,
     "converged", one step evaluated; counted by the steps it evaluates, the loop goes on to the optimum
-    u = 0 within its 10 tries an iteration.  A lambda of 0 (a damaged checkpoint's) starts at the floor."""
+    u = 0 within its 10 tries an iteration.  A caller's lambda of 0 starts at the floor."""
     evaluated = []
 
     def evaluate(u, with_jacobian):

@@ -265,7 +265,7 @@ def _damped_step(evaluate, st: OptimizerState, cost: float, options: LMOptions, 
     With a ``guard``, a second round from central differences where the first found no step
     (``st.J``, ``st.n_fd``, ``st.lam`` are updated in place).
     """
-    st.lam = max(st.lam, LAMBDA_MIN)     # a lambda of 0 (a caller's, a damaged checkpoint's) would never grow
+    st.lam = max(st.lam, LAMBDA_MIN)     # a caller's lambda of 0 would never grow (a checkpoint's is checked on resume)
     for attempt in range(2):
         refused, tried = None, 0
         JtJ, g = st.J.T @ st.J, st.J.T @ st.r

@@ -125,7 +125,7 @@ def start_or_resume(pb: FitProblem, cfg: FitConfig, checkpoint: Path | None, res
         raise FitError(f"{checkpoint}: lambda = {lam!r} is not a positive number; delete it to start again, "
                        "or drop --resume")
     log.info("resuming from iteration %d (cost %.6g)", ck["iteration"], ck["history"][-1])
-    return Start(np.array(ck["u"]), ck["lambda"], ck["history"], ck["iteration"])
+    return Start(np.array(ck["u"]), lam, ck["history"], ck["iteration"])
 
 
 def multiple_shooting(pb: FitProblem, cfg: FitConfig, start: Start) -> tuple[Start, dict]:
