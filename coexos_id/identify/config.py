@@ -125,6 +125,11 @@ class FitConfig:
     # ((flat name, sd [SI]), ...) of the participant's measured set-up (geometry.*, arm.*) fitted per
     # participant with a Gaussian prior at the manifest's value and the measurement's sd (TOML table
     # [fit.measured]; errors in the set-up, fit/README.md, "Measured set-up")
+    profile: tuple[str, ...] = ()
+    # globs of fitted parameters whose 95 % intervals are profile likelihoods (identify/profile.py): over the
+    # labels ("P03/arm.forearm_length_m") or the flat names ("arm.*": every participant's); each point refits
+    # the parameter's block (a participant's, with the device held; the whole problem for a device parameter)
+    profile_iterations: int = _field(8, min=1)    # Levenberg-Marquardt iterations of each profile point's refit
     start_transient_s: float = _field(0.02, min=0.0)
     # samples of each trial's first seconds carry no weight: the simulation starts at rest with the drive
     # loop unloaded, a log need not (fit/README.md, "Drive friction")

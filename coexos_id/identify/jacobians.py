@@ -47,9 +47,11 @@ def resolve_jacobian_mode(mode: str, engine: str = "mjx") -> str:
 
 def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode: str = "auto",
                          fd_step: float = 1e-2, engine: str = "mjx"):
-    """``residuals(U, trials) -> (n_trials, R)`` and ``jacobians(U, trials) -> (n_trials, R, k)``.
+    """``residuals(U, trials) -> (n_trials, R)`` and ``jacobians(U, trials, columns=None) -> (n_trials, R, k)``.
 
-    ``U`` is (n_trials, k): each trial's slice of ``u`` (see ``FitLayout.trial_columns``).
+    ``U`` is (n_trials, k): each trial's slice of ``u`` (see ``FitLayout.trial_columns``); ``columns``:
+    only these of the k (central differences then take only their lanes; a block of the problem,
+    ``identify/profile.py``).
     ``engine``: ``"native"`` (the C plugin: every lane one ``mujoco.rollout`` lane on all cores,
     :func:`native_lane_program`; central differences only) or ``"mjx"`` (jitted JAX programs).
     ``mode``: ``"fd"`` (the CPU default, ``"auto"``: :func:`resolve_jacobian_mode`): central
@@ -64,14 +66,16 @@ def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode
     if engine == "native":
         lanes = native_lane_program(sim, layout, cfg)
         return (lambda U, trials: lanes(np.asarray(U)[None], trials)[0],
-                lambda U, trials: central_differences_batched(lanes, U, trials, fd_step))
+                lambda U, trials, columns=None: central_differences_batched(lanes, U, trials, fd_step, columns))
     res = make_trial_residual(sim, layout, cfg)
     if mode == "fd":
         lanes = lane_program(res)
         return (lambda U, trials: lanes(np.asarray(U)[None], trials)[0],
-                lambda U, trials: central_differences_batched(lanes, U, trials, fd_step))
+                lambda U, trials, columns=None: central_differences_batched(lanes, U, trials, fd_step, columns))
+    pick_columns = lambda J, columns: J if columns is None else np.asarray(J)[..., np.asarray(columns, int)]
     if mode == "vmap":
-        return jax.jit(jax.vmap(res)), jax.jit(jax.vmap(jax.jacfwd(res)))
+        jac = jax.jit(jax.vmap(jax.jacfwd(res)))
+        return jax.jit(jax.vmap(res)), lambda U, trials, columns=None: pick_columns(jac(U, trials), columns)
     # On a CPU, vmapping a long rollout's JVP is slower than a loop and compiles for minutes:
     # one compiled residual and one compiled JVP, called per trial (and per column).
     one = jax.jit(res)
@@ -81,9 +85,10 @@ def make_batch_functions(sim: Simulator, layout: FitLayout, cfg: SimConfig, mode
     def residuals(U, trials):
         return np.stack([np.asarray(one(U[i], pick(trials, i))) for i in range(U.shape[0])])
 
-    def jacobians(U, trials):
+    def jacobians(U, trials, columns=None):
         eye = np.eye(U.shape[1])
-        return np.stack([np.stack([np.asarray(column(U[i], eye[j], pick(trials, i))) for j in range(U.shape[1])],
+        js = range(U.shape[1]) if columns is None else columns
+        return np.stack([np.stack([np.asarray(column(U[i], eye[j], pick(trials, i))) for j in js],
                                   axis=-1) for i in range(U.shape[0])])
 
     return residuals, jacobians
@@ -156,11 +161,15 @@ def call_padded(f, lane_args, trials):
     return jax.tree.map(lambda y: np.asarray(y)[:n_l, :n_t], f(*lane_args, trials))
 
 
-def central_differences_batched(lanes, U, trials, step: float) -> np.ndarray:
-    """:func:`central_differences` with all 2k evaluations as lanes of one call of :func:`lane_program`."""
+def central_differences_batched(lanes, U, trials, step: float, columns=None) -> np.ndarray:
+    """:func:`central_differences` with all 2k evaluations as lanes of one call of :func:`lane_program`
+    (``columns``: only these of the k, 2 lanes each)."""
     U = np.asarray(U, float)
-    k = U.shape[1]
-    E = np.concatenate([np.eye(k), -np.eye(k)]) * step
+    eye = np.eye(U.shape[1])
+    if columns is not None:
+        eye = eye[np.asarray(columns, int)]
+    k = eye.shape[0]
+    E = np.concatenate([eye, -eye]) * step
     R = np.asarray(lanes(U[None] + E[:, None, :], trials))
     return np.stack([(R[j] - R[k + j]) / (2 * step) for j in range(k)], axis=-1)
 

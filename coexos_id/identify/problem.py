@@ -99,6 +99,41 @@ class FitProblem:
                 J = np.concatenate([J, self.prior.jacobian(np.asarray(residuals.dphys_du(u, self.lo, self.hi)))])
         return r, J, r_t
 
+    def evaluate_block(self, u, trials, free, jacobian: bool = False):
+        """The objective of a block of the problem -> ``(r, J | None)``: the residuals of the trials
+        ``trials`` (indices) and the prior's rows of the entries ``free`` (indices of ``u``), and their
+        Jacobian with respect to ``u[free]`` alone (the recipe's mode; central differences take only the
+        block's lanes).  The rest of ``u`` is held.  A participant's block (its entries and its trials'
+        offsets, ``profile.participant_block``) is exact: no other trial sees its entries.  On MJX a
+        block of another number of trials compiles anew."""
+        trials, free = list(trials), np.asarray(free, int)
+        views = [self.layout.trial_columns(i) for i in trials]
+        U = np.stack([u[c] for c in views])
+        sub = jax.tree.map(lambda a: np.asarray(a)[trials], self.batch)
+        r_t = np.asarray(self.residuals_fn(U, sub))
+        r, J = r_t.reshape(-1), None
+        if jacobian:
+            where = {g: j for j, g in enumerate(free)}
+            local = sorted({k for view in views for k, g in enumerate(view) if g in where})
+            J_t = np.asarray(self.jacobians_fn(U, sub, local))
+            R = r_t.shape[1]
+            J = np.zeros((r.size, free.size))
+            for i, view in enumerate(views):
+                for c, k in enumerate(local):
+                    if view[k] in where:
+                        J[i * R:(i + 1) * R, where[view[k]]] = J_t[i, :, c]
+        if self.prior is not None:
+            x = np.asarray(residuals.to_physical(u, self.lo, self.hi))[free]
+            mean, std = self.prior.mean[free], self.prior.std[free]
+            has = np.isfinite(mean)
+            r = np.concatenate([r, ((x - mean) / std)[has]])
+            if J is not None:
+                dxdu = np.asarray(residuals.dphys_du(u, self.lo, self.hi))[free]
+                Jp = np.zeros((int(has.sum()), free.size))
+                Jp[np.arange(int(has.sum())), np.flatnonzero(has)] = (dxdu / std)[has]
+                J = np.concatenate([J, Jp])
+        return r, J
+
     def sensor_errors(self, u) -> tuple[np.ndarray, np.ndarray]:
         """The profiled sensor errors of every trial at ``u``: ``(gains (n_trials, 3), offsets (n_trials, 5))``.
 

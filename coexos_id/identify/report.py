@@ -246,9 +246,15 @@ def _inputs_html(result, cfg, about: dict) -> str:
 def _page(result, cfg, figs, about: dict) -> str:
     """The report's HTML: how the fit ended, its inputs, the parameter table, the weak directions, the figures."""
     rows = []
+    profiled = (getattr(result, "uncertainty", {}) or {}).get("profile", {})
     for lab, x, lo, hi in zip(result.layout.labels(), result.x, *result.ci95):
         unit = unit_of(lab.split("/")[-1])
-        rows.append(f"<tr><td>{html.escape(lab)}</td><td>{x:.6g}</td><td>[{lo:.4g}, {hi:.4g}]</td>"
+        how = ""
+        if lab in profiled:
+            p = profiled[lab]
+            how = (f" profile likelihood{' (open)' if any(p['open']) else ''}; linear "
+                   f"[{p['linear'][0]:.4g}, {p['linear'][1]:.4g}]")
+        rows.append(f"<tr><td>{html.escape(lab)}</td><td>{x:.6g}</td><td>[{lo:.4g}, {hi:.4g}]{html.escape(how)}</td>"
                     f"<td>{html.escape(unit)}</td></tr>")
     weak = "".join(
         f"<li>singular value {w['relative']:.2e} of the largest: "

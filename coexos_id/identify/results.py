@@ -116,7 +116,8 @@ def results_document(result: FitResult, cfg: FitConfig) -> dict:
     """params.json: a complete parameter set (device + cohort-mean participant values) with 95 % CIs.
 
     ``parameters`` loads with ``paramfile.load`` (extra keys are ignored there).
-    ``participants`` holds each participant's fitted values and intervals, ``trials`` the channel
+    ``participants`` holds each participant's fitted values and intervals (``ci95_method`` and
+    ``ci95_linear`` where the recipe's ``profile`` made it a profile likelihood), ``trials`` the channel
     delays fitted per trial, ``sensor_errors`` the sensor offsets and gains profiled out per trial,
     ``cohort`` the mean and spread of every participant parameter (the prior of the new-patient
     workflow, :func:`load_prior`), the rest is diagnostics (``chi_square``: :func:`chi_square_check`).
@@ -124,8 +125,13 @@ def results_document(result: FitResult, cfg: FitConfig) -> dict:
     lay = result.layout
     lo, hi = result.ci95
     labels = lay.labels()
-    entry = lambda name, j: {"value": float(result.x[j]), "unit": unit_of(name),
-                             "ci95": [float(lo[j]), float(hi[j])]}
+    profiled = result.uncertainty.get("profile", {})
+
+    def entry(name, j):
+        e = {"value": float(result.x[j]), "unit": unit_of(name), "ci95": [float(lo[j]), float(hi[j])]}
+        if labels[j] in profiled:        # the profile likelihood's (identify/profile.py), the linear one beside it
+            e.update(ci95_method="profile likelihood", ci95_linear=profiled[labels[j]]["linear"])
+        return e
     per_part = {pid: {} for pid in lay.participants}
     per_trial = {tid: {} for tid in lay.trials}
     for j, lab in enumerate(labels):

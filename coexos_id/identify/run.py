@@ -10,7 +10,8 @@
    (:func:`feedforward_tare`);
 5. uncertainty: the Jacobian for the intervals and the covariance the recipe asks for (:func:`covariance`);
 6. consider: what the parameters held fixed add to it (:func:`consider`);
-7. package the result (:func:`package`).
+7. profile likelihood: the intervals of the parameters the recipe names (``profile.profile_intervals``);
+8. package the result (:func:`package`).
 
 The maths is in ``residuals.py``, ``optimize.py`` and ``uncertainty.py``; the files in ``results.py``.
 """
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from coexos_id import fileio
-from coexos_id.identify import optimize, shooting, uncertainty
+from coexos_id.identify import optimize, profile, shooting, uncertainty
 from coexos_id.identify.config import FitConfig, FitError
 from coexos_id.identify.prepare import RawTrial
 from coexos_id.identify.problem import FitProblem, build_problem
@@ -93,7 +94,10 @@ def run_fit(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params | Non
     cov, info = covariance(pb, cfg, fit.state, J, n_fd, shooting_info if first_stage is None else None)
     if cfg.consider:
         cov = consider(pb, cfg, fit.state, J, cov, info)
-    result = package(pb, cfg, fit.state, J, cov, info)
+    profiled = {}
+    if cfg.profile:
+        profiled, info["profile"] = profile.profile_intervals(pb, cfg, fit.state.u, fit.state.r, J, cov)
+    result = package(pb, cfg, fit.state, J, cov, info, profiled)
     if first_stage is not None:
         result.uncertainty.update(first_stage_cost_history=first_stage.state.history,
                                   first_stage_iterations=first_stage.state.iterations,
@@ -272,11 +276,14 @@ def consider(pb: FitProblem, cfg: FitConfig, st: optimize.OptimizerState, J: np.
 
 
 def package(pb: FitProblem, cfg: FitConfig, st: optimize.OptimizerState, J: np.ndarray, cov: np.ndarray,
-            info: dict) -> FitResult:
-    """The result: values, 95 % intervals, correlations, identifiability, residuals, each participant's set."""
+            info: dict, profiled: dict[int, tuple[float, float]] | None = None) -> FitResult:
+    """The result: values, 95 % intervals (the profile likelihood's where ``profiled`` has one: entry ->
+    (lo, hi)), correlations, identifiability, residuals, each participant's set."""
     u = st.u
     x = np.asarray(to_physical(u, pb.lo, pb.hi))
-    ci = uncertainty.confidence_intervals(u, cov, pb.lo, pb.hi)
+    ci = tuple(np.array(c) for c in uncertainty.confidence_intervals(u, cov, pb.lo, pb.hi))
+    for j, (lo, hi) in (profiled or {}).items():
+        ci[0][j], ci[1][j] = lo, hi
     info["ci95_relative_width"] = [float(v) for v in (ci[1] - ci[0]) / np.where(x == 0, 1.0, np.abs(x))]
     sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     dxdu = np.asarray(dphys_du(u, pb.lo, pb.hi))
