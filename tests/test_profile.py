@@ -106,6 +106,33 @@ def test_a_bound_the_data_cannot_reject_is_an_open_end():
     assert lo.end == pytest.approx(np.tan(1.2 - Z * 0.3) - v_hat[0], rel=0.05)
 
 
+def test_a_diverged_simulation_a_steep_wall_and_a_levelling_profile():
+    """Where the simulation diverges beyond +0.15 the end is found short of it, not at the estimate; a
+    wall the regula falsi would creep along gives an end on its outer side (conservative); a profile
+    that levels off below the threshold is open, not cut short where the points ran out."""
+    def diverging(v, jac):
+        r = np.array([v[0] / 0.1, v[1] / 0.1]) * (np.nan if v[0] > 0.15 else 1.0)
+        return r, (np.eye(2) * 10.0 if jac else None)
+    lo, hi = _side_ends(diverging, np.zeros(2), 0, 0.1, np.eye(2) * 100.0)
+    assert lo.end == pytest.approx(-Z * 0.1, rel=1e-6)
+    assert 0.14 < hi.end <= 0.2 and not hi.open and any(rise is None for _, rise in hi.points)
+
+    def wall(v, jac):
+        d = v[0]
+        r = np.array([2 * d + 1e4 * max(abs(d) - 0.3, 0.0) ** 2])
+        return r, (np.array([[2 + (2e4 * (abs(d) - 0.3) * np.sign(d) if abs(d) > 0.3 else 0.0)]]) if jac else None)
+    _, hi = _side_ends(wall, np.zeros(1), 0, 0.5, np.array([[4.0]]))
+    D = 0.5 * Z * Z * 0.25 * 4.0
+    exact = sp_optimize.brentq(lambda d: 0.5 * wall(np.array([d]), False)[0][0] ** 2 - D, 0.3, 1.0)
+    assert exact <= hi.end < exact + 0.05 * Z * 0.5
+
+    top = np.sqrt(0.92) * Z            # the rise levels off at 0.92 of the threshold z^2 / 2
+    level = lambda v, jac: (np.array([top * np.tanh(v[0] / (0.1 * top))]),
+                            np.array([[(1 - np.tanh(v[0] / (0.1 * top)) ** 2) / 0.1]]) if jac else None)
+    _, hi = _side_ends(level, np.zeros(1), 0, 0.1, np.array([[100.0]]))
+    assert hi.open and hi.converged and hi.end == pytest.approx(profile.WIDEST * Z * 0.1)
+
+
 # ---------------------------------------------------------------------------
 # On a fit
 
@@ -164,7 +191,9 @@ def test_a_participants_block_is_the_rows_and_columns_of_the_whole_objective(two
     assert profile.selected(("shoulder.*",), pb.layout) == [pb.layout.labels().index("p01/shoulder.l0_m"),
                                                             pb.layout.labels().index("p02/shoulder.l0_m")]
     with pytest.raises(FitError, match="profile: 'arm.hand_mass_kg' names no fitted parameter"):
-        profile.selected(("arm.hand_mass_kg",), pb.layout)
+        problem.build_problem(trials, dataclasses.replace(cfg, profile=("arm.hand_mass_kg",)), sim=half_ms_sim)
+    with pytest.raises(FitError, match="names only channel offsets, which are not profiled"):
+        problem.build_problem(trials, dataclasses.replace(cfg, profile=("offset.*",)), sim=half_ms_sim)
 
 
 def test_a_profile_end_is_where_a_fit_with_the_parameter_held_there_costs_the_threshold_more(two_people, half_ms_sim):
@@ -178,7 +207,7 @@ def test_a_profile_end_is_where_a_fit_with_the_parameter_held_there_costs_the_th
     for lab, e in rec.items():
         j = labels.index(lab)
         print(lab, e["estimate"], "profile", e["profile"], "linear", e["linear"], "refits", e["refits"])
-        assert [res.ci95[0][j], res.ci95[1][j]] == e["profile"] and not any(e["open"])
+        assert [res.ci95[0][j], res.ci95[1][j]] == e["profile"] and not any(e["open"]) and all(e["converged"])
         assert e["profile"][0] < e["estimate"] < e["profile"][1]
         lin = np.subtract(e["linear"], e["estimate"])
         prof = np.subtract(e["profile"], e["estimate"])
@@ -187,7 +216,7 @@ def test_a_profile_end_is_where_a_fit_with_the_parameter_held_there_costs_the_th
     doc = results_document(res, cfg)           # params.json: the profile's interval, the linear one beside it
     e = doc["participants"]["p02"]["geometry.d0_m"]
     assert e["ci95_method"] == "profile likelihood" and e["ci95"] == rec["p02/geometry.d0_m"]["profile"]
-    assert e["ci95_linear"] == rec["p02/geometry.d0_m"]["linear"]
+    assert e["ci95_linear"] == rec["p02/geometry.d0_m"]["linear"] and e["ci95_open"] == [False, False]
     assert "ci95_method" not in doc["participants"]["p01"]["geometry.d0_m"]
     # From outside: p02 alone, d0 held at the profile's upper end (not fitted: the manifest's value is moved
     # there), the device held at the fit's P3 spring.

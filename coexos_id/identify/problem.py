@@ -290,6 +290,9 @@ def _check_recipe(cfg: FitConfig, layout: residuals.FitLayout, base: params.Para
     if not 0.0 <= cfg.start_transient_s < 1.0:
         raise FitError(f"start_transient_s = {cfg.start_transient_s}: expected a few samples' worth, "
                        "0 <= start_transient_s < 1 s")
+    if cfg.profile:
+        from coexos_id.identify import profile      # checked here, not after hours of fitting
+        profile.selected(cfg.profile, layout)
     if cfg.jacobian == "fd" and cfg.fd_step <= 0:
         raise FitError("jacobian = 'fd' needs fd_step > 0 (the central-difference step, unconstrained units)")
 

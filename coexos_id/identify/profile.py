@@ -113,9 +113,13 @@ def selected(patterns: tuple[str, ...], layout) -> list[int]:
         hits = [j for j in range(n_fitted)
                 if fnmatch.fnmatchcase(labels[j], pat) or fnmatch.fnmatchcase(labels[j].split("/")[-1], pat)]
         if not hits:
-            raise FitError(f"profile: {pat!r} names no fitted parameter; the fitted ones are the recipe's device, "
-                           "participant and [fit.measured] names (`coexos-id params --list`), e.g. "
-                           "\"arm.forearm_length_m\" or \"P01/arm.*\"")
+            offsets = any(fnmatch.fnmatchcase(lab, pat) or fnmatch.fnmatchcase(lab.split("/")[-1], pat)
+                          for lab in labels[n_fitted:])
+            raise FitError(f"profile: {pat!r} " + ("names only channel offsets, which are not profiled (their "
+                                                   "intervals are linear)" if offsets else
+                                                   "names no fitted parameter") +
+                           "; profile takes the recipe's device, participant and [fit.measured] names "
+                           "(`coexos-id params --list`), e.g. \"arm.forearm_length_m\" or \"P01/arm.*\"")
         out += [j for j in hits if j not in out]
     return out
 
@@ -134,11 +138,13 @@ def threshold(sd_k: float, H_block: np.ndarray, k_local: int, z: float = Z95) ->
 
 @dataclasses.dataclass
 class Side:
-    """One side of a profile: the points evaluated ``(delta, rise, v)`` and where the threshold is crossed."""
+    """One side of a profile: the points evaluated ``(delta, rise)`` (rise None where the simulation
+    diverged) and where the threshold is crossed."""
     sign: float
     points: list = dataclasses.field(default_factory=list)
     end: float = math.nan           # offset of the end from u_k (unconstrained), signed
-    open: bool = False              # the threshold was not reached within WIDEST half-widths
+    open: bool = False              # the threshold was not reached: the interval goes on beyond ``end``
+    converged: bool = True          # False: the points ran out first; ``end`` is the bracket's outer end
     refits: int = 0
 
 
@@ -150,10 +156,14 @@ def profile_side(evaluate, v_hat: np.ndarray, k: int, sign: float, width: float,
     Each point holds ``v_k = v_hat_k + delta`` and refits the rest (:func:`optimize.levenberg_marquardt`
     with ``options``) from the nearest point so far, moved by the linear model's conditional shift
     ``-H_oo^-1 H_ok delta``.  The end is the root of ``q - 1``, ``q = sqrt(rise / D)`` (``|delta| /
-    width`` for a linear model): from ``|delta| = width`` outwards to ``|delta| / q`` (at least doubling
-    where ``q < 0.8``: a flat valley) until the root is bracketed, then regula falsi with the Illinois
-    rule (a curved profile would hold one end of the bracket); found where ``|q - 1| < TOLERANCE``,
-    interpolated after ``steps`` points, open beyond ``WIDEST`` half-widths.
+    width`` for a linear model): from ``|delta| = width`` outwards along the secant of ``q`` through the
+    last two points (1.25-4x further each time; 4x where ``q`` stops rising: a profile that levels off
+    below the threshold) until the root is bracketed, then regula falsi with the Illinois rule (a curved
+    profile would hold one end of the bracket), kept a tenth of the bracket off its ends, and a
+    bisection after any step that did not halve the bracket (a steep wall) or where the simulation
+    diverged (an infinite rise).  Found
+    where ``|q - 1| < TOLERANCE``; open beyond ``WIDEST`` half-widths; where the ``steps`` points run
+    out first, the bracket's outer end, not converged (the conservative end).
     """
     n = v_hat.size
     rest = np.array([j for j in range(n) if j != k], int)
@@ -164,7 +174,7 @@ def profile_side(evaluate, v_hat: np.ndarray, k: int, sign: float, width: float,
     side = Side(sign)
     known = [(0.0, v_hat[rest])]                # (|delta|, rest of v at that point)
     lo, hi, kept = [0.0, -1.0], None, None       # bracket ends (|delta|, q - 1); which end the last point kept
-    a = width
+    a, span = width, math.inf                    # the next |delta|; the bracket's width before the last point
     for _ in range(steps):
         near = min(known, key=lambda p: abs(p[0] - a))
         w0 = near[1] + slope * sign * (a - near[0])
@@ -178,24 +188,30 @@ def profile_side(evaluate, v_hat: np.ndarray, k: int, sign: float, width: float,
         # cost from it fell 2.5 below the fit's in 3 iterations, from the unshifted rest it stayed 7.2 above
         # after 9 (the cost along the length alone rose 2,700; benchmarks/cohort_fit/README.md, session 21).
         r0, J0, _ = reduced(w0, True)
-        st = optimize.levenberg_marquardt(reduced, w0, r0, J0, None, options, final_jacobian=False, label=label)
         side.refits += 1
-        rise = optimize.cost_of(st.r) - c0
-        side.points.append((sign * a, rise))
-        known.append((a, st.u))
-        f = math.sqrt(max(rise, 0.0) / D) - 1.0
-        log.info("%s: %+.4g (unconstrained) from the optimum: the cost rises %.4g (threshold %.4g), after %d "
-                 "iterations (%s)", label, sign * a, rise, D, st.iterations, st.stop)
+        if np.all(np.isfinite(r0)) and np.all(np.isfinite(J0)):
+            st = optimize.levenberg_marquardt(reduced, w0, r0, J0, None, options, final_jacobian=False, label=label)
+            rise, w_end, how = optimize.cost_of(st.r) - c0, st.u, f"after {st.iterations} iterations ({st.stop})"
+        else:
+            rise, w_end, how = math.inf, None, "the simulation diverged at the start of the refit"
+        finite = math.isfinite(rise)
+        side.points.append((sign * a, rise if finite else None))
+        if finite:
+            known.append((a, w_end))
+        f = math.sqrt(max(rise, 0.0) / D) - 1.0 if finite else math.inf
+        log.info("%s: %+.4g (unconstrained) from the optimum: the cost rises %.4g (threshold %.4g), %s",
+                 label, sign * a, rise, D, how)
         if abs(f) < TOLERANCE:
             side.end = sign * a
             return side
         if hi is None and f < 0:
-            lo = [a, f]
             if a >= WIDEST * width:
                 side.end, side.open = sign * a, True
                 return side
-            q = f + 1.0
-            a = min(max(a / max(q, 0.25), 2.0 * a if q < 0.8 else 0.0), 4.0 * a, WIDEST * width)
+            slope = (f - lo[1]) / (a - lo[0])            # of q along |delta|, from the last point (or the optimum)
+            guess = a - f / slope if slope > 0 else 4.0 * a
+            lo = [a, f]
+            a = min(max(guess, 1.25 * a), 4.0 * a, WIDEST * width)
             continue
         if hi is None:
             hi = [a, f]
@@ -209,11 +225,17 @@ def profile_side(evaluate, v_hat: np.ndarray, k: int, sign: float, width: float,
             if kept == "lo":
                 hi[1] *= 0.5
             kept = "lo"
-        a = _secant(lo, hi)
+        halved = hi[0] - lo[0] <= 0.5 * span
+        span = hi[0] - lo[0]
+        if math.isfinite(hi[1]) and halved:         # regula falsi, kept a tenth of the bracket off its ends
+            a = min(max(_secant(lo, hi), lo[0] + 0.1 * span), hi[0] - 0.1 * span)
+        else:
+            a = 0.5 * (lo[0] + hi[0])
+    side.converged = False
     if hi is None:
         side.end, side.open = sign * lo[0], True
     else:
-        side.end = sign * _secant(lo, hi)
+        side.end = sign * hi[0]
     return side
 
 
@@ -228,17 +250,19 @@ def profile_intervals(pb, cfg: FitConfig, u: np.ndarray, r: np.ndarray, J: np.nd
 
     ``u``, ``r``, ``J``, ``cov``: the fit's optimum, its objective and Jacobian there, and the covariance
     of its reported intervals.  Returns ``({index: (lo, hi) physical}, record)``: the record per label
-    has the estimate, the linear and the profile interval, the threshold, whether an end is open, the
-    points ``[value, rise of the cost]`` and the number of refits; ``lower_cost_found`` where a point
+    has the estimate, the linear and the profile interval (an open side at the parameter's bound), the
+    threshold, which ends are open and which were found before the points ran out (``converged``), the
+    points ``[value, rise of the cost]`` (None where the simulation diverged) and the number of refits, or
+    ``skipped`` and why (a linear sd of 0: the linear interval is kept); ``lower_cost_found`` where a point
     cost less than the optimum (the fit had not converged in that block: its interval is measured from
     the fit's point, and a warning says so).  Both sides of every entry are refitted on threads where
-    the engine is native (its rollouts release the GIL).
+    the engine is native (its rollouts release the GIL) and no device entry (a whole-problem block) is named.
     """
     lay = pb.layout
     labels = lay.labels()
     indices = selected(cfg.profile, lay)
     options = dataclasses.replace(optimize.fit_options(cfg, cfg.profile_iterations), pattern_moves=0)
-    jobs = []
+    jobs, record = [], {}
     for g in indices:
         block = block_of(lay, g)
         rows = block_rows(pb, block)
@@ -246,7 +270,12 @@ def profile_intervals(pb, cfg: FitConfig, u: np.ndarray, r: np.ndarray, J: np.nd
         H = Jb.T @ Jb
         k = int(np.searchsorted(block.free, g))
         sd = math.sqrt(max(float(cov[g, g]), 0.0))
-        D = threshold(sd, H, k, z)
+        D = threshold(sd, H, k, z) if sd > 0 else 0.0
+        if not (math.isfinite(sd) and sd > 0 and math.isfinite(D) and D > 0):
+            record[labels[g]] = {"skipped": "its linear standard deviation is 0 or not finite (a direction the data and "
+                                            "the prior do not reach): the linear interval is kept"}
+            log.warning("profile of %s: %s", labels[g], record[labels[g]]["skipped"])
+            continue
         evaluate = lambda v, jac, block=block: pb.evaluate_block(_put(u, block.free, v), block.trials, block.free, jac)
         for sign in (1.0, -1.0):
             jobs.append((g, sign, evaluate, u[block.free], k, z * sd, D, 0.5 * float(rb @ rb), H,
@@ -258,31 +287,40 @@ def profile_intervals(pb, cfg: FitConfig, u: np.ndarray, r: np.ndarray, J: np.nd
         g, sign, evaluate, v_hat, k, width, D, c0, H, label = job
         return profile_side(evaluate, v_hat, k, sign, width, D, c0, H, options, label=label)
 
-    sides = _map(run, jobs, parallel=pb.engine == "native")
-    out, record = {}, {}
+    # Threads for participants' blocks only: each rollout batch has its own memory budget
+    # (backend.LANE_BATCH_BYTES), and the whole problem's Jacobians on two threads would take twice it.
+    whole = any(g < lay.n_device for g in indices)
+    sides = _map(run, jobs, parallel=pb.engine == "native" and not whole)
+    x_of = lambda g, d: float(to_physical(np.array([u[g] + d]), pb.lo[g:g + 1], pb.hi[g:g + 1])[0])
+    ends = {}
     for (g, sign, _, _, _, width, D, _, _, _), side in zip(jobs, sides):
-        rec = record.setdefault(labels[g], {"threshold": D, "refits": 0, "points": [], "open": [False, False]})
+        rec = record.setdefault(labels[g], {"estimate": x_of(g, 0.0), "threshold": D, "refits": 0, "points": [],
+                                            "open": [False, False], "converged": [True, True],
+                                            "linear": [x_of(g, -width), x_of(g, width)]})
+        i = 0 if sign < 0 else 1
         rec["refits"] += side.refits
-        to_x = lambda d, g=g: float(to_physical(np.array([u[g] + d]), pb.lo[g:g + 1], pb.hi[g:g + 1])[0])
-        rec["points"] += [[to_x(d), rise] for d, rise in side.points]
-        rec["open"][0 if sign < 0 else 1] = side.open
-        rec["lo" if sign < 0 else "hi"] = to_x(side.end)
-        rec["linear_lo" if sign < 0 else "linear_hi"] = to_x(-width if sign < 0 else width)
-    for g in indices:
+        rec["points"] += [[x_of(g, d), rise] for d, rise in side.points]
+        rec["open"][i], rec["converged"][i] = side.open, side.converged
+        # an open side: nothing up to the last point was rejected, and beyond it nothing was tried -- the bound
+        ends.setdefault(g, [0.0, 0.0])[i] = (float((pb.lo if sign < 0 else pb.hi)[g]) if side.open
+                                             else x_of(g, side.end))
+    out = {}
+    for g, (lo, hi) in ends.items():
         rec = record[labels[g]]
-        rec["points"].sort()
-        rec["estimate"] = float(to_physical(u[g:g + 1], pb.lo[g:g + 1], pb.hi[g:g + 1])[0])
-        rec["profile"] = [rec.pop("lo"), rec.pop("hi")]
-        rec["linear"] = [rec.pop("linear_lo"), rec.pop("linear_hi")]
-        lowest = min(rise for _, rise in rec["points"])
+        rec["points"].sort(key=lambda p: p[0])
+        rec["profile"] = [lo, hi]
+        lowest = min((rise for _, rise in rec["points"] if rise is not None), default=0.0)
         if lowest < -LOWER * rec["threshold"]:
             rec["lower_cost_found"] = -lowest
             log.warning("profile of %s: a point costs %.4g less than the fit's optimum; the fit had not converged "
                         "in this block (its interval is measured from the fit's point); refit with more "
-                        "iterations or from that point", labels[g], -lowest)
-        out[g] = tuple(rec["profile"])
+                        "iterations or from that point (profile.refit_block)", labels[g], -lowest)
+        if not all(rec["converged"]):
+            log.warning("profile of %s: the %d points of a side ran out before its end was found; the bracket's "
+                        "outer end is reported (raise profile_iterations, or look at its points)", labels[g], POINTS)
+        out[g] = (lo, hi)
         log.info("profile of %s: %.6g, 95 %% [%.6g, %.6g]%s (linear [%.6g, %.6g]), %d refits", labels[g],
-                 rec["estimate"], *rec["profile"], " (open)" if any(rec["open"]) else "", *rec["linear"],
+                 rec["estimate"], lo, hi, " (open: the bound)" if any(rec["open"]) else "", *rec["linear"],
                  rec["refits"])
     return out, record
 

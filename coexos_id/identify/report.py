@@ -250,7 +250,7 @@ def _page(result, cfg, figs, about: dict) -> str:
     for lab, x, lo, hi in zip(result.layout.labels(), result.x, *result.ci95):
         unit = unit_of(lab.split("/")[-1])
         how = ""
-        if lab in profiled:
+        if "profile" in profiled.get(lab, {}):
             p = profiled[lab]
             how = (f" profile likelihood{' (open)' if any(p['open']) else ''}; linear "
                    f"[{p['linear'][0]:.4g}, {p['linear'][1]:.4g}]")

@@ -116,8 +116,9 @@ def results_document(result: FitResult, cfg: FitConfig) -> dict:
     """params.json: a complete parameter set (device + cohort-mean participant values) with 95 % CIs.
 
     ``parameters`` loads with ``paramfile.load`` (extra keys are ignored there).
-    ``participants`` holds each participant's fitted values and intervals (``ci95_method`` and
-    ``ci95_linear`` where the recipe's ``profile`` made it a profile likelihood), ``trials`` the channel
+    ``participants`` holds each participant's fitted values and intervals (``ci95_method``, ``ci95_linear``
+    and ``ci95_open`` -- an open side is at the parameter's bound -- where the recipe's ``profile`` made it a
+    profile likelihood), ``trials`` the channel
     delays fitted per trial, ``sensor_errors`` the sensor offsets and gains profiled out per trial,
     ``cohort`` the mean and spread of every participant parameter (the prior of the new-patient
     workflow, :func:`load_prior`), the rest is diagnostics (``chi_square``: :func:`chi_square_check`).
@@ -129,8 +130,9 @@ def results_document(result: FitResult, cfg: FitConfig) -> dict:
 
     def entry(name, j):
         e = {"value": float(result.x[j]), "unit": unit_of(name), "ci95": [float(lo[j]), float(hi[j])]}
-        if labels[j] in profiled:        # the profile likelihood's (identify/profile.py), the linear one beside it
-            e.update(ci95_method="profile likelihood", ci95_linear=profiled[labels[j]]["linear"])
+        if "profile" in profiled.get(labels[j], {}):   # the profile likelihood's (identify/profile.py), the linear one beside it
+            p = profiled[labels[j]]
+            e.update(ci95_method="profile likelihood", ci95_linear=p["linear"], ci95_open=p["open"])
         return e
     per_part = {pid: {} for pid in lay.participants}
     per_trial = {tid: {} for tid in lay.trials}
