@@ -177,23 +177,12 @@ def profile_side(evaluate, v_hat: np.ndarray, k: int, sign: float, width: float,
     a, span = width, math.inf                    # the next |delta|; the bracket's width before the last point
     for _ in range(steps):
         near = min(known, key=lambda p: abs(p[0] - a))
-        w0 = near[1] + slope * sign * (a - near[0])
-        fixed = v_hat[k] + sign * a
-
-        def reduced(w, jacobian, fixed=fixed):
-            r, J = evaluate(np.insert(w, k, fixed), jacobian)
-            return r, (None if J is None else np.delete(J, k, axis=1)), None
-
         # The linear model's shift matters: on seed 2020's P03, with the forearm's length held 5.6 mm out, the
         # cost from it fell 2.5 below the fit's in 3 iterations, from the unshifted rest it stayed 7.2 above
         # after 9 (the cost along the length alone rose 2,700; benchmarks/cohort_fit/README.md, session 21).
-        r0, J0, _ = reduced(w0, True)
+        rise, w_end, how = _point(evaluate, k, v_hat[k] + sign * a, near[1] + slope * sign * (a - near[0]), c0,
+                                  options, label)
         side.refits += 1
-        if np.all(np.isfinite(r0)) and np.all(np.isfinite(J0)):
-            st = optimize.levenberg_marquardt(reduced, w0, r0, J0, None, options, final_jacobian=False, label=label)
-            rise, w_end, how = optimize.cost_of(st.r) - c0, st.u, f"after {st.iterations} iterations ({st.stop})"
-        else:
-            rise, w_end, how = math.inf, None, "the simulation diverged at the start of the refit"
         finite = math.isfinite(rise)
         side.points.append((sign * a, rise if finite else None))
         if finite:
@@ -237,6 +226,20 @@ def profile_side(evaluate, v_hat: np.ndarray, k: int, sign: float, width: float,
     else:
         side.end = sign * hi[0]
     return side
+
+
+def _point(evaluate, k: int, fixed: float, w0: np.ndarray, c0: float, options: optimize.LMOptions, label: str):
+    """One profile point: entry ``k`` held at ``fixed``, the rest refitted from ``w0`` -> ``(rise of the cost
+    over c0, the rest at the end or None, how the refit ended)``; an infinite rise where it diverged."""
+    def reduced(w, jacobian):
+        r, J = evaluate(np.insert(w, k, fixed), jacobian)
+        return r, (None if J is None else np.delete(J, k, axis=1)), None
+
+    r0, J0, _ = reduced(w0, True)
+    if not (np.all(np.isfinite(r0)) and np.all(np.isfinite(J0))):
+        return math.inf, None, "the simulation diverged at the start of the refit"
+    st = optimize.levenberg_marquardt(reduced, w0, r0, J0, None, options, final_jacobian=False, label=label)
+    return optimize.cost_of(st.r) - c0, st.u, f"after {st.iterations} iterations ({st.stop})"
 
 
 def _secant(lo, hi) -> float:
