@@ -17,6 +17,7 @@ from coexos_id.experiments import protocol
 from coexos_id.experiments import simulate as experiments
 from coexos_id.identify import optimize, problem, profile
 from coexos_id.identify.config import FitConfig, FitError
+from coexos_id.identify.residuals import to_physical
 from coexos_id.identify.results import results_document
 from coexos_id.identify.run import run_fit
 from coexos_id.model import params
@@ -232,5 +233,11 @@ def test_a_profile_end_is_where_a_fit_with_the_parameter_held_there_costs_the_th
     block = profile.participant_block(pb.layout, "p02")
     rb = pb.evaluate_block(res.u, block.trials, block.free)[0]
     rise = held.cost_history[-1] + prior_term - 0.5 * float(rb @ rb)
-    print("threshold", e["threshold"], "rise of the independent fit", rise)
-    assert rise == pytest.approx(e["threshold"], rel=0.15)
+    # and one point of the profile asked for there (profile_point, what benchmarks/cohort_fit/profile_run.py --at runs)
+    j = res.layout.labels().index("p02/geometry.d0_m")
+    options = optimize.LMOptions(iterations=cfg.profile_iterations, lambda0=cfg.lambda0, tolerance=cfg.tolerance)
+    point, end, _ = profile.profile_point(pb, res.u, j, e["profile"][1], options)
+    print("threshold", e["threshold"], "rise of the independent fit", rise, "profile_point", point)
+    assert rise == pytest.approx(e["threshold"], rel=0.15) and point == pytest.approx(rise, rel=0.05)
+    assert end is not None
+    np.testing.assert_allclose(np.asarray(to_physical(end, pb.lo, pb.hi))[j], e["profile"][1], rtol=1e-9)

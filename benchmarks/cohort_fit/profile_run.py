@@ -10,6 +10,9 @@ which interval holds it.
     .venv/bin/python benchmarks/cohort_fit/profile_run.py --cohort /tmp/c2020 \\
         --checkpoint benchmarks/cohort_fit/checkpoint_session20_seed2020_025.json \\
         --polish P03 --profile "P03/arm.*" --json /tmp/profile.json
+
+``--at V1 V2 ...`` holds the one parameter ``--profile`` names at each value instead and prints the rise of
+its block's cost after a refit (``profile.profile_point``): the profile's points, without the search.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ import json
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 
 HERE = Path(__file__).resolve().parent
@@ -37,6 +42,9 @@ def main(argv=None) -> int:
     ap.add_argument("--polish", nargs="*", default=[], help="participants whose blocks are refitted first")
     ap.add_argument("--polish-iterations", type=int, default=20)
     ap.add_argument("--only", nargs="*", default=[], help="only these participants' trials")
+    ap.add_argument("--at", nargs="+", type=float, default=None,
+                    help="instead of the intervals: hold the (one) parameter --profile names at each of these "
+                         "physical values, refit its block (--profile-iterations) and print the rise of the cost")
     ap.add_argument("--save-point", type=Path, default=None,
                     help="write the point after the polish here (a checkpoint: labels and u), before the profiles")
     ap.add_argument("--json", type=Path, default=None)
@@ -77,6 +85,8 @@ def main(argv=None) -> int:
         doc["polish"][pid] = {"cost_history": st.history, "iterations": st.iterations, "stop": st.stop}
         print(f"{pid}'s block: {st.history[0]:.6g} -> {st.history[-1]:.6g} in {st.iterations} iterations "
               f"({st.stop})", flush=True)
+    if args.at is not None:
+        return points_at(pb, cfg, u, args, doc, t0)
     r, J, r_t = pb.evaluate(u, "recipe")
     state = optimize.OptimizerState(u, r, J, r_t, cfg.lambda0, [0.5 * float(r @ r)])
     cov, info = run.covariance(pb, cfg, state, J, 0, None)
@@ -104,6 +114,35 @@ def main(argv=None) -> int:
     known = [row for row in rows if row["truth"] is not None]
     print(f"covered: linear {sum(row['covered_linear'] for row in known)} / {len(known)}, "
           f"profile {sum(row['covered_profile'] for row in known)} / {len(known)}; {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def points_at(pb, cfg, u, args, doc, t0) -> int:
+    """``--at``: the profile's points at chosen values of one parameter (``profile.profile_point``)."""
+    from coexos_id.identify import optimize, profile
+    from coexos_id.identify.residuals import to_physical
+    named = profile.selected(cfg.profile, pb.layout)
+    labels = pb.layout.labels()
+    if len(named) != 1:
+        raise SystemExit(f"--at takes one parameter; --profile names {len(named)}: "
+                         + ", ".join(labels[j] for j in named))
+    g = named[0]
+    block = profile.block_of(pb.layout, g)
+    r, J = pb.evaluate_block(u, block.trials, block.free, True)
+    options = dataclasses.replace(optimize.fit_options(cfg, cfg.profile_iterations), pattern_moves=0)
+    doc["points"] = []
+    print(f"{labels[g]} at {float(to_physical(u[g:g + 1], pb.lo[g:g + 1], pb.hi[g:g + 1])[0]):.6g}: block cost "
+          f"{0.5 * float(r @ r):.6g} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    for value in args.at:
+        rise, end, how = profile.profile_point(pb, u, g, value, options, J.T @ J)
+        x = None if end is None else np.asarray(to_physical(end, pb.lo, pb.hi))
+        same = [j for j in block.free if labels[j].split("/")[0] == labels[g].split("/")[0] and "/arm." in labels[j]]
+        doc["points"].append({"value": value, "rise": rise if np.isfinite(rise) else None, "how": how,
+                              "arm": {} if x is None else {labels[j]: float(x[j]) for j in same}})
+        print(f"  held at {value:.6g}: the block's cost rises {rise:.4g}, {how}; {time.perf_counter() - t0:.0f} s; "
+              + ", ".join(f"{labels[j].split('/')[-1]} {x[j]:.4g}" for j in same if x is not None), flush=True)
+        if args.json:
+            args.json.write_text(json.dumps(doc, indent=1, allow_nan=False, default=float))
     return 0
 
 

@@ -102,6 +102,28 @@ def refit_block(pb, u: np.ndarray, block: Block, options: optimize.LMOptions, la
     return _put(u, block.free, st.u), st
 
 
+def profile_point(pb, u: np.ndarray, index: int, value: float, options: optimize.LMOptions, H: np.ndarray | None = None,
+                  ) -> tuple[float, np.ndarray | None, str]:
+    """One point of the profile of entry ``index`` of ``u`` (the fit's point): held at the physical ``value``,
+    the rest of its block refitted from the linear model's shift -> ``(rise of the block's cost, u at the
+    end or None where the simulation diverged, how the refit ended)``.  ``H``: the block's Gauss-Newton
+    matrix at ``u`` (one block Jacobian when not given).  What :func:`profile_side` does at each point, for
+    a point of one's choosing."""
+    from coexos_id.identify.residuals import to_unconstrained
+    block = block_of(pb.layout, index)
+    k = int(np.searchsorted(block.free, index))
+    r, J = pb.evaluate_block(u, block.trials, block.free, H is None)
+    H = J.T @ J if H is None else H
+    rest = np.array([j for j in range(block.free.size) if j != k], int)
+    delta = float(to_unconstrained(np.array([value]), pb.lo[index:index + 1], pb.hi[index:index + 1])[0]) - u[index]
+    v_hat = u[block.free]
+    slope = -np.linalg.solve(H[np.ix_(rest, rest)], H[rest, k])
+    evaluate = lambda v, jac: pb.evaluate_block(_put(u, block.free, v), block.trials, block.free, jac)
+    rise, w, how = _point(evaluate, k, v_hat[k] + delta, v_hat[rest] + slope * delta, 0.5 * float(r @ r), options,
+                          f"profile point {value:.6g}")
+    return rise, (None if w is None else _put(u, block.free, np.insert(w, k, v_hat[k] + delta))), how
+
+
 def selected(patterns: tuple[str, ...], layout) -> list[int]:
     """Entries of ``u`` that the recipe's ``profile`` patterns name: globs over the labels (``P03/arm.*``)
     or over the flat names (``arm.forearm_length_m``: every participant's); the channel offsets are not
