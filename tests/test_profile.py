@@ -15,7 +15,7 @@ from scipy import optimize as sp_optimize
 
 from coexos_id.experiments import protocol
 from coexos_id.experiments import simulate as experiments
-from coexos_id.identify import optimize, problem, profile
+from coexos_id.identify import optimize, problem, profile, report
 from coexos_id.identify.config import FitConfig, FitError
 from coexos_id.identify.residuals import to_physical
 from coexos_id.identify.results import results_document
@@ -197,7 +197,8 @@ def test_a_participants_block_is_the_rows_and_columns_of_the_whole_objective(two
         problem.build_problem(trials, dataclasses.replace(cfg, profile=("offset.*",)), sim=half_ms_sim)
 
 
-def test_a_profile_end_is_where_a_fit_with_the_parameter_held_there_costs_the_threshold_more(two_people, half_ms_sim):
+def test_a_profile_end_is_where_a_fit_with_the_parameter_held_there_costs_the_threshold_more(two_people, half_ms_sim,
+                                                                                              tmp_path):
     """The fit's profile of p02's d0, checked from outside: p02's trial fitted with d0 held at the profile's
     upper end (its prior term added by hand) costs the threshold more than at the optimum."""
     trials, cfg = two_people
@@ -219,6 +220,8 @@ def test_a_profile_end_is_where_a_fit_with_the_parameter_held_there_costs_the_th
     assert e["ci95_method"] == "profile likelihood" and e["ci95"] == rec["p02/geometry.d0_m"]["profile"]
     assert e["ci95_linear"] == rec["p02/geometry.d0_m"]["linear"] and e["ci95_open"] == [False, False]
     assert "ci95_method" not in doc["participants"]["p01"]["geometry.d0_m"]
+    page = report.write_report(res, cfg, tmp_path / "report").read_text()
+    assert page.count("profile likelihood; linear [") == 3         # the report names the three profiled rows
     # From outside: p02 alone, d0 held at the profile's upper end (not fitted: the manifest's value is moved
     # there), the device held at the fit's P3 spring.
     e = rec["p02/geometry.d0_m"]
