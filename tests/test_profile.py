@@ -167,12 +167,14 @@ def half_ms_sim():
 @pytest.fixture(scope="module")
 def two_people(half_ms_sim):
     """Experiment I of two participants whose d0 is 1.5 mm above and 1 mm below the measured set-up; the
-    device's P3 spring and the participants' l0 and d0 (measured, 2 mm) fitted, delays fitted."""
+    device's P3 spring and the participants' l0 and d0 (measured, 2 mm) fitted, delays fitted; the profiles of
+    p02's d0, both l0 and the spring."""
     trials = [_trial(half_ms_sim, "p01", "I", 0.0015, 5), _trial(half_ms_sim, "p02", "I", -0.001, 6)]
     cfg = FitConfig(device=("sliders.P3.stiffness_n_per_m",), participant=("shoulder.l0_m",), fit_offsets=True,
                     torque_offsets=False, displacement_noise_m=NOISE_D, torque_noise_nm=NOISE_T, timestep_s=0.0005,
                     substeps=20, max_iterations=20, jacobian="fd", backend="native", intervals="gauss-newton",
-                    measured=(("geometry.d0_m", 0.002),), profile=("p02/geometry.d0_m", "shoulder.l0_m"))
+                    measured=(("geometry.d0_m", 0.002),),
+                    profile=("p02/geometry.d0_m", "shoulder.l0_m", "sliders.P3.stiffness_n_per_m"))
     return trials, cfg
 
 
@@ -205,7 +207,8 @@ def test_a_profile_end_is_where_a_fit_with_the_parameter_held_there_costs_the_th
     res = run_fit(trials, cfg, progress=False, sim=half_ms_sim)
     rec = res.uncertainty["profile"]
     labels = res.layout.labels()
-    assert set(rec) == {"p02/geometry.d0_m", "p01/shoulder.l0_m", "p02/shoulder.l0_m"}
+    assert set(rec) == {"p02/geometry.d0_m", "p01/shoulder.l0_m", "p02/shoulder.l0_m",
+                        "sliders.P3.stiffness_n_per_m"}       # the device's: its block is the whole problem
     for lab, e in rec.items():
         j = labels.index(lab)
         print(lab, e["estimate"], "profile", e["profile"], "linear", e["linear"], "refits", e["refits"])
@@ -221,7 +224,7 @@ def test_a_profile_end_is_where_a_fit_with_the_parameter_held_there_costs_the_th
     assert e["ci95_linear"] == rec["p02/geometry.d0_m"]["linear"] and e["ci95_open"] == [False, False]
     assert "ci95_method" not in doc["participants"]["p01"]["geometry.d0_m"]
     page = report.write_report(res, cfg, tmp_path / "report").read_text()
-    assert page.count("profile likelihood; linear [") == 3         # the report names the three profiled rows
+    assert page.count("profile likelihood; linear [") == 4         # the report names the profiled rows
     # From outside: p02 alone, d0 held at the profile's upper end (not fitted: the manifest's value is moved
     # there), the device held at the fit's P3 spring.
     e = rec["p02/geometry.d0_m"]
