@@ -20,6 +20,10 @@ the other participants held: exact for them (no other trial sees its entries), a
 3-participant cohort's Jacobian, and what it adds to the linear interval is the participant's own
 nonlinearity.  A device parameter's block is the whole problem.
 
+A profile is local: its refits follow the basin the fit is in.  At seed 2020's optimum P03's block has
+two minima 50 apart at one forearm length, and the profile from the fit's point stays in its own
+(benchmarks/cohort_fit/README.md, session 21).
+
 Pure NumPy around ``FitProblem.evaluate_block`` and the package's one Levenberg-Marquardt loop.
 """
 
