@@ -8,7 +8,8 @@ sides next to the central-difference slope's prediction, flags the entries whose
 that carry most of the change, with the distance to the nearest arrival of a slider at an end stop in the
 measured draw wires (``--near-stop``: that many samples around an arrival are counted as "at a stop").
 ``--mask-stops K`` gives the torque channels zero weight within K samples of each arrival and scans again
-(the diagnostic of ``README.md``, session 22; not a recipe option).
+(the diagnostic of ``README.md``, session 22; the recipe's ``end_stop_window_samples`` leaves out every
+channel there).
 
     .venv/bin/python benchmarks/cohort_fit/roughness.py --cohort out/c2020 \\
         --checkpoint benchmarks/cohort_fit/checkpoint_session20_seed2020_025.json --participant P03
@@ -30,18 +31,6 @@ sys.path.insert(0, str(HERE))
 import run as cohort_run  # noqa: E402  (benchmarks/cohort_fit/run.py: recipe, start)
 
 N_DRAW_WIRES, N_TORQUES = 3, 5
-
-
-def stop_arrivals(d_meas: np.ndarray, d_weight: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                  margin_m: float = 1.5e-3, moved_m: float = 1e-3) -> list[int]:
-    """Samples at which a measured draw wire comes within ``margin_m`` of its slider's end stop from inside,
-    having moved more than ``moved_m`` over the two samples before (an impact, not the noise of a slider
-    that rests at its stop, as P3 does at the strapping pose)."""
-    near = ((d_meas > hi - margin_m) | (d_meas < lo + margin_m)) & (d_weight > 0)
-    moving = np.zeros_like(near)
-    moving[2:] = np.abs(d_meas[2:] - d_meas[:-2]) > moved_m
-    return sorted({int(k) for c in range(near.shape[1])
-                   for k in np.flatnonzero(near[1:, c] & ~near[:-1, c] & moving[1:, c]) + 1})
 
 
 def sample_name(k: int, n_samples: int) -> tuple[str, int]:
@@ -120,6 +109,7 @@ def main(argv=None) -> int:
     jaxsetup.configure(x64=cfg.x64)
     from coexos_id.data import datasets
     from coexos_id.identify import problem, profile
+    from coexos_id.identify.prepare import end_stop_arrivals
     from machine_info import describe
     trials = [t for t in problem.raw_trials_from_dataset(datasets.load(cohort_run.DATASET))
               if t.participant == args.participant]
@@ -130,7 +120,8 @@ def main(argv=None) -> int:
     block = profile.participant_block(pb.layout, args.participant)
     lo, hi = (np.array(s[:N_DRAW_WIRES]) for s in (pb.sim.layout.passive_lo, pb.sim.layout.passive_hi))
     b = pb.batch
-    arrivals = {i: stop_arrivals(np.asarray(b.d_meas[i]), np.asarray(b.d_weight[i]), lo, hi) for i in range(len(trials))}
+    arrivals = {i: end_stop_arrivals(np.where(np.asarray(b.d_weight[i]) > 0, np.asarray(b.d_meas[i]), np.nan), lo, hi)
+                for i in range(len(trials))}
     print(f"machine: {describe()}; {len(trials)} trials; step {cfg.timestep_s * 1e3:g} ms; at {args.checkpoint}")
     print("slider end-stop arrivals (measured draw wires, sample numbers): "
           + "; ".join(f"{pb.trials[i].trial_id} {a}" for i, a in arrivals.items() if a))
