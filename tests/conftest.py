@@ -57,3 +57,24 @@ def fast_reference(sim: Simulator, experiment: str = "III", seconds: float = 2.0
     q, qd, _ = protocol.reference(spec, sim.dt)
     n = int(round(seconds / sim.dt)) // sim.substeps * sim.substeps
     return spec, q[:n], qd[:n]
+
+
+@pytest.fixture(scope="session")
+def cohort_2020(tmp_path_factory) -> Path:
+    """Seed 2020's cohort (3 participants, the short protocol, the native engine), made as
+    ``benchmarks/cohort_fit`` made it for its checkpoints: the dataset folder."""
+    from coexos_id.cli import main as cli
+    out = tmp_path_factory.mktemp("c2020")
+    assert cli.main(["simulate-cohort", "--participants", "3", "--seed", "2020", "--protocol", "short",
+                     "--backend", "native", "--out", str(out)]) == 0
+    return out / "dataset"
+
+
+def cohort_trial(dataset: Path, trial_id: str) -> list:
+    """The one trial ``trial_id`` of ``dataset`` as the fit reads it (a list of one ``RawTrial``)."""
+    from coexos_id.data import datasets
+    from coexos_id.identify import problem
+    trials = [t for t in problem.raw_trials_from_dataset(datasets.load(dataset)) if t.trial_id == trial_id]
+    assert len(trials) == 1, trial_id
+    return trials
+

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import cohort_trial
 
 from coexos_id.identify import problem
 from coexos_id.identify.config import FitConfig
@@ -30,16 +31,9 @@ OFFSETS = np.linspace(-0.01, 0.01, 9)      # unconstrained units; the fit's cent
 
 
 @pytest.fixture(scope="module")
-def trial(tmp_path_factory):
-    """P01's Experiment III trial of seed 2020's cohort, made as the benchmark made it."""
-    from coexos_id.cli import main as cli
-    from coexos_id.data import datasets
-    out = tmp_path_factory.mktemp("c2020")
-    assert cli.main(["simulate-cohort", "--participants", "3", "--seed", "2020", "--protocol", "short",
-                     "--backend", "native", "--out", str(out)]) == 0
-    trials = [t for t in problem.raw_trials_from_dataset(datasets.load(out / "dataset")) if t.trial_id == TRIAL]
-    assert len(trials) == 1
-    return trials
+def trial(cohort_2020):
+    """P01's Experiment III trial of seed 2020's cohort."""
+    return cohort_trial(cohort_2020, TRIAL)
 
 
 def line_roughness(trials, cfg: FitConfig) -> dict[str, float]:

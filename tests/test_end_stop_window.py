@@ -1,4 +1,4 @@
-"""The recipe's ``end_stop_window_samples``: samples around a slider's end-stop impact leave the cost.
+"""The recipe's ``end_stop_window_s``: samples around a slider's end-stop impact leave the cost.
 
 At seed 2020's cohort optimum X (``benchmarks/cohort_fit/checkpoint_session20_seed2020_025.json``) P03's
 slider P3 reaches its 120 mm end stop in Experiment II.  The impact makes the simulated R2 torque spike for
@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import cohort_trial
 
 from coexos_id.identify import problem
 from coexos_id.identify.config import FitConfig, FitError
@@ -38,28 +39,21 @@ def test_arrivals_are_impacts_not_a_slider_resting_at_its_stop():
     expected_p1 = int(np.flatnonzero(d[:, 0] < LO[0] + 1.5e-3)[0])
     expected_p3 = int(np.flatnonzero(d[:, 2] > HI[2] - 1.5e-3)[0])
     assert end_stop_arrivals(d, LO, HI) == sorted([expected_p1, expected_p3])
-    d[expected_p3 - 5:, 2] = np.nan                   # unweighted (absent) readings are never near a stop
+    d[expected_p3 - 5:, 2] = np.nan                   # a non-finite reading is never near a stop
     assert end_stop_arrivals(d, LO, HI) == [expected_p1]
 
 
 def test_a_negative_window_is_refused_by_name(tmp_path):
     recipe = tmp_path / "recipe.toml"
-    recipe.write_text("[fit]\nend_stop_window_samples = -1\n")
-    with pytest.raises(FitError, match=r"recipe.toml.*end_stop_window_samples"):
+    recipe.write_text("[fit]\nend_stop_window_s = -0.01\n")
+    with pytest.raises(FitError, match=r"recipe.toml.*end_stop_window_s"):
         FitConfig.load(recipe)
 
 
 @pytest.fixture(scope="module")
-def trial(tmp_path_factory):
-    """P03's Experiment II trial of seed 2020's cohort, made as the benchmark made it."""
-    from coexos_id.cli import main as cli
-    from coexos_id.data import datasets
-    out = tmp_path_factory.mktemp("c2020")
-    assert cli.main(["simulate-cohort", "--participants", "3", "--seed", "2020", "--protocol", "short",
-                     "--backend", "native", "--out", str(out)]) == 0
-    trials = [t for t in problem.raw_trials_from_dataset(datasets.load(out / "dataset")) if t.trial_id == TRIAL]
-    assert len(trials) == 1
-    return trials
+def trial(cohort_2020):
+    """P03's Experiment II trial of seed 2020's cohort."""
+    return cohort_trial(cohort_2020, TRIAL)
 
 
 def cost_changes(trials, cfg: FitConfig, name: str, eps: float = 1e-5) -> tuple[float, float, int]:
@@ -81,11 +75,12 @@ def cost_changes(trials, cfg: FitConfig, name: str, eps: float = 1e-5) -> tuple[
 
 def test_the_window_takes_the_impacts_step_out_of_the_cost(trial):
     cfg = dataclasses.replace(FitConfig.load(ROOT / "fit" / "default.toml"), backend="native")
-    plus, minus, unweighted_0 = cost_changes(trial, dataclasses.replace(cfg, end_stop_window_samples=0),
+    plus, minus, unweighted_0 = cost_changes(trial, dataclasses.replace(cfg, end_stop_window_s=0.0),
                                              "P03/geometry.d0_m")
     assert min(plus, minus) > 0.5, (plus, minus)          # a step: up on both sides (4.9 / 1.7 when found)
-    plus_w, minus_w, unweighted = cost_changes(trial, dataclasses.replace(cfg, end_stop_window_samples=3),
+    plus_w, minus_w, unweighted = cost_changes(trial, dataclasses.replace(cfg, end_stop_window_s=0.04),
                                                "P03/geometry.d0_m")
-    assert plus_w * minus_w < 0 and max(abs(plus_w), abs(minus_w)) < 0.1, (plus_w, minus_w)   # +0.048 / -0.039
-    # (1 sample: +5.0 / +1.7, 2: -0.83 / -0.45; the spike's sample is two after the arrival's)
-    assert unweighted - unweighted_0 == 7 * 5        # one arrival: 7 samples of the five torques (and the 3 draw wires)
+    assert plus_w * minus_w < 0 and max(abs(plus_w), abs(minus_w)) < 0.1, (plus_w, minus_w)
+    # (10 ms: +5.0 / +1.7, 20 ms: -0.83 / -0.45, 30 ms: +0.048 / -0.039 when found: the spike's sample is two
+    # after the arrival's here, and a trial's draw wires may lag its torques by up to 17 ms more)
+    assert unweighted - unweighted_0 == 9 * 5        # one arrival: 9 samples of the five torques (and the 3 draw wires)

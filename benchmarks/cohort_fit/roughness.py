@@ -7,9 +7,9 @@ sides next to the central-difference slope's prediction, flags the entries whose
 ``--flag`` on either side, and for the roughest entries names the samples (trial, channel, sample, time)
 that carry most of the change, with the distance to the nearest arrival of a slider at an end stop in the
 measured draw wires (``--near-stop``: that many samples around an arrival are counted as "at a stop").
-``--mask-stops K`` gives the torque channels zero weight within K samples of each arrival and scans again
-(the diagnostic of ``README.md``, session 22; the recipe's ``end_stop_window_samples`` leaves out every
-channel there).
+The problem is the recipe's with every sample weighted (``end_stop_window_s = 0``).  ``--mask-stops K``
+gives the torque channels zero weight within K samples of each arrival and scans again (the diagnostic of
+``README.md``, session 22; the recipe's ``end_stop_window_s`` leaves out every channel there).
 
     .venv/bin/python benchmarks/cohort_fit/roughness.py --cohort out/c2020 \\
         --checkpoint benchmarks/cohort_fit/checkpoint_session20_seed2020_025.json --participant P03
@@ -104,28 +104,17 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.cohort is not None:
         cohort_run.DATASET, cohort_run.TRUTH = args.cohort / "dataset", args.cohort / "truth.json"
-    from coexos_id import jaxsetup
-    cfg = cohort_run.recipe(args.timestep)
-    jaxsetup.configure(x64=cfg.x64)
-    from coexos_id.data import datasets
-    from coexos_id.identify import problem, profile
-    from coexos_id.identify.prepare import end_stop_arrivals
     from machine_info import describe
-    trials = [t for t in problem.raw_trials_from_dataset(datasets.load(cohort_run.DATASET))
-              if t.participant == args.participant]
-    if not trials:
-        raise SystemExit(f"--participant {args.participant}: no trials of that participant in {cohort_run.DATASET}")
-    pb = problem.build_problem(trials, cfg)
-    u, _ = cohort_run.mapped_start(args.checkpoint, pb.layout.labels(), pb.u0)
-    block = profile.participant_block(pb.layout, args.participant)
+    from coexos_id.identify.prepare import end_stop_arrivals
+    cfg, pb, u, block = cohort_run.participant_problem(args.participant, args.timestep, args.checkpoint, 0.0)
     lo, hi = (np.array(s[:N_DRAW_WIRES]) for s in (pb.sim.layout.passive_lo, pb.sim.layout.passive_hi))
     b = pb.batch
     arrivals = {i: end_stop_arrivals(np.where(np.asarray(b.d_weight[i]) > 0, np.asarray(b.d_meas[i]), np.nan), lo, hi)
-                for i in range(len(trials))}
-    print(f"machine: {describe()}; {len(trials)} trials; step {cfg.timestep_s * 1e3:g} ms; at {args.checkpoint}")
+                for i in range(len(pb.trials))}
+    print(f"machine: {describe()}; {len(pb.trials)} trials; step {cfg.timestep_s * 1e3:g} ms; at {args.checkpoint}")
     print("slider end-stop arrivals (measured draw wires, sample numbers): "
           + "; ".join(f"{pb.trials[i].trial_id} {a}" for i, a in arrivals.items() if a))
-    report(pb, block, u, args, arrivals, "as the recipe weighs the samples")
+    report(pb, block, u, args, arrivals, "every sample weighted (end_stop_window_s = 0)")
     if args.mask_stops is not None:
         w = np.array(b.t_weight)
         for i, a in arrivals.items():

@@ -88,6 +88,27 @@ def mapped_start(checkpoint: Path, labels: list[str], u0: np.ndarray) -> tuple[n
     return u, sum(lab in old for lab in labels)
 
 
+def participant_problem(participant: str, timestep_s: float | None, checkpoint: Path,
+                        end_stop_window_s: float | None = None):
+    """``fit/default.toml``'s problem of one participant's trials of ``DATASET`` (float64 configured), the
+    point ``checkpoint`` mapped onto it, and the participant's block -> ``(cfg, problem, u, block)``.
+    ``end_stop_window_s``: the recipe's ``end_stop_window_s`` replaced (None: the recipe's)."""
+    import dataclasses
+    from coexos_id import jaxsetup
+    cfg = recipe(timestep_s)
+    if end_stop_window_s is not None:
+        cfg = dataclasses.replace(cfg, end_stop_window_s=end_stop_window_s)
+    jaxsetup.configure(x64=cfg.x64)
+    from coexos_id.data import datasets
+    from coexos_id.identify import problem, profile
+    trials = [t for t in problem.raw_trials_from_dataset(datasets.load(DATASET)) if t.participant == participant]
+    if not trials:
+        raise SystemExit(f"--participant {participant}: no trials of that participant in {DATASET}")
+    pb = problem.build_problem(trials, cfg)
+    u, _ = mapped_start(checkpoint, pb.layout.labels(), pb.u0)
+    return cfg, pb, u, profile.participant_block(pb.layout, participant)
+
+
 def recipe(timestep_s: float | None = None, path: Path | None = None):
     """``fit/default.toml`` (or ``path``); with ``timestep_s`` its simulation step replaced, the sample
     interval kept."""

@@ -37,27 +37,20 @@ def main(argv=None) -> int:
     ap.add_argument("--held-iterations", type=int, default=25, help="stage A's cap")
     ap.add_argument("--iterations", type=int, default=30, help="stage B's cap")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--end-stop-window", type=float, default=None, metavar="S",
+                    help="the recipe's end_stop_window_s [s] replaced (0: every sample weighted, as before session 22)")
     args = ap.parse_args(argv)
     if args.cohort is not None:
         cohort_run.DATASET, cohort_run.TRUTH = args.cohort / "dataset", args.cohort / "truth.json"
-    from coexos_id import jaxsetup
-    cfg = cohort_run.recipe(args.timestep)
-    jaxsetup.configure(x64=cfg.x64)
-    from coexos_id.data import datasets
-    from coexos_id.identify import optimize, problem, profile
+    from coexos_id.identify import optimize, profile
     from machine_info import describe
-    trials = [t for t in problem.raw_trials_from_dataset(datasets.load(cohort_run.DATASET))
-              if t.participant == args.participant]
-    if not trials:
-        raise SystemExit(f"--participant {args.participant}: no trials of that participant in {cohort_run.DATASET}")
-    pb = problem.build_problem(trials, cfg)
+    cfg, pb, x_point, block = cohort_run.participant_problem(args.participant, args.timestep, args.checkpoint,
+                                                                 args.end_stop_window)
     labels = pb.layout.labels()
-    x_point, _ = cohort_run.mapped_start(args.checkpoint, labels, pb.u0)
-    block = profile.participant_block(pb.layout, args.participant)
     held = {j for j in block.free if labels[j].split("/")[-1] in dict(cfg.measured)}
     truth = cohort_run.truth_by_label(labels)
     shown = [j for j in block.free if j in held or labels[j].endswith("shoulder.l0_m")]
-    print(f"machine: {describe()}; {len(trials)} trials; step {cfg.timestep_s * 1e3:g} ms; the device at "
+    print(f"machine: {describe()}; {len(pb.trials)} trials; step {cfg.timestep_s * 1e3:g} ms; the device at "
           f"{args.checkpoint}", flush=True)
     t0 = time.perf_counter()
     doc = {"machine": describe(), "checkpoint": str(args.checkpoint), "participant": args.participant,

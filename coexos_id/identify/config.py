@@ -133,10 +133,10 @@ class FitConfig:
     start_transient_s: float = _field(0.02, min=0.0)
     # samples of each trial's first seconds carry no weight: the simulation starts at rest with the drive
     # loop unloaded, a log need not (fit/README.md, "Drive friction")
-    end_stop_window_samples: int = _field(0, min=0)
-    # k > 0: the samples within k of each arrival of a slider at its end stop that the measured draw wires
-    # show carry no weight in any channel: the impact lasts less than a sample interval, so which phase of it
-    # a sample reads jumps with the parameters (fit/README.md, "The cost's steps"); 0: every sample counts
+    end_stop_window_s: float = _field(0.0, min=0.0)
+    # > 0: the samples within this time of each arrival of a slider at its end stop that the measured draw
+    # wires show carry no weight in any channel: the impact lasts less than a sample interval, so which phase
+    # of it a sample reads jumps with the parameters (fit/README.md, "The cost's steps"); 0: every sample counts
     max_step: float = _field(0.5, min=0.0)       # largest LM step per unknown, unconstrained units (0: none)
     pattern_moves: int = _field(0, min=0)
     # k > 0: after every k accepted LM steps, a pattern move along their sum while the cost falls (residuals

@@ -45,7 +45,7 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Para
             feedforward: SimConfig | None = None, start_transient_s: float = 0.0,
             torque_tare_nm: np.ndarray | None = None, torque_lowpass_hz: float = 0.0,
             torque_delay: bool = True, logged_reference: bool = False,
-            end_stop_window: int = 0) -> tuple[residuals.TrialData, int]:
+            end_stop_window_s: float = 0.0) -> tuple[residuals.TrialData, int]:
     """Measured channels -> reference for the drives and weighted targets (NumPy, unpadded).
 
     ``feedforward``: the fit's simulation settings; with it the drives' reference
@@ -59,9 +59,9 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Para
     ``logged_reference``: the drives follow the reference the device logged (``ref_R*_rad``, a cubic spline
     through its samples) with their own PD loop and gear friction, as the device ran them; nothing is
     rebuilt from the measured angles or torques (``feedforward`` is then ignored).
-    Samples before ``start_transient_s`` get zero weight, and with ``end_stop_window`` = k > 0 the samples
-    within k of each end-stop arrival of the measured draw wires (:func:`end_stop_arrivals`).  Returns
-    ``(trial, simulation steps)``.
+    Samples before ``start_transient_s`` get zero weight, and with ``end_stop_window_s`` > 0 the samples
+    within that time of each end-stop arrival of the measured draw wires (:func:`end_stop_arrivals`).
+    Returns ``(trial, simulation steps)``.
     """
     c = raw.columns
     t = np.asarray(c["time_s"], float)
@@ -101,10 +101,10 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Para
                                                         np.asarray(fixed.device.drives.armature_kg_m2),
                                                         feedforward, sim.dt, rate)
     weight = (t >= start_transient_s).astype(float)[:, None]
-    if end_stop_window > 0:
+    if end_stop_window_s > 0:
         lo, hi = (np.asarray(lim[:d.shape[1]], float) for lim in (sim.layout.passive_lo, sim.layout.passive_hi))
         for k in end_stop_arrivals(d, lo, hi):
-            weight[max(0, k - end_stop_window):k + end_stop_window + 1] = 0.0
+            weight[np.abs(t - t[k]) <= end_stop_window_s + 1e-9] = 0.0
     return residuals.TrialData(Condition(np.asarray(raw.lock, float), np.asarray(raw.strapped, float)), q, qd, t,
                                d, tq, np.ones_like(d) * weight, np.ones_like(tq) * weight,
                                jax.tree.map(np.asarray, fixed), ff_e, ff_ed,
@@ -112,18 +112,18 @@ def prepare(raw: RawTrial, sim: Simulator, max_trial_s: float, base: params.Para
 
 
 def end_stop_arrivals(d: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin_m: float = 1.5e-3,
-                      moved_m: float = 1e-3) -> list[int]:
+                      approach_m: float = 1e-3) -> list[int]:
     """Samples at which a measured draw wire (``d`` (M, 3) [m], the sliders' travel limits ``lo``, ``hi``)
-    comes within ``margin_m`` of an end stop from inside, having moved more than ``moved_m`` over the two
-    samples before: an impact, not the noise of a slider that rests at its stop (P3 does at the strapping
-    pose).  Non-finite readings are never near a stop."""
+    comes within ``margin_m`` of an end stop, having been farther than ``margin_m + approach_m`` from every
+    stop three samples before: an impact, not the noise of a slider that rests at or near its stop (P3 rests
+    at its lower stop at the strapping pose).  A non-finite reading is never near a stop."""
     d = np.asarray(d, float)
     with np.errstate(invalid="ignore"):
-        near = (d > hi - margin_m) | (d < lo + margin_m)
-        moving = np.zeros_like(near)
-        moving[2:] = np.abs(d[2:] - d[:-2]) > moved_m
-    return sorted({int(k) for c in range(d.shape[1])
-                   for k in np.flatnonzero(near[1:, c] & ~near[:-1, c] & moving[1:, c]) + 1})
+        gap = np.minimum(hi - d, d - lo)
+        near, far = gap < margin_m, gap > margin_m + approach_m
+    arrive = np.zeros_like(near)
+    arrive[3:] = near[3:] & ~near[2:-1] & far[:-3]
+    return sorted({int(k) for k in np.flatnonzero(arrive.any(axis=1))})
 
 
 def _logged_reference(raw: RawTrial, t: np.ndarray, t_sim: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -213,7 +213,7 @@ def build_problem(trials: list[RawTrial], cfg: FitConfig, *, base: params.Params
     tares = [None] * len(trials) if torque_tare_nm is None else list(torque_tare_nm)
     prepared = [prepare(t, sim, cfg.max_trial_s, base, sim_cfg if cfg.feedforward else None,
                         cfg.start_transient_s, tare, cfg.feedforward_torque_lowpass_hz,
-                        cfg.feedforward_torque_delay, cfg.drive_reference == "logged", cfg.end_stop_window_samples)
+                        cfg.feedforward_torque_delay, cfg.drive_reference == "logged", cfg.end_stop_window_s)
                 for t, tare in zip(trials, tares)]
     batch = pad_batch([p for p, _ in prepared], [n for _, n in prepared], cfg)
     engine = jacobians.fit_engine(cfg.backend, cfg.jacobian)
