@@ -58,9 +58,9 @@ def scan(pb, block, u, eps: float, flag: float) -> list[dict]:
     return rows
 
 
-def carriers(pb, u, j: int, eps: float, arrivals: dict, top: int = 4) -> list[str]:
-    """The samples whose cost moves most when entry ``j`` moves by ``eps``, with their distance to an arrival."""
-    _, _, r0 = pb.evaluate(u, None)
+def carriers(pb, u, r0, j: int, eps: float, arrivals: dict, top: int = 4) -> list[str]:
+    """The samples whose cost moves most when entry ``j`` moves by ``eps`` (``r0``: the residuals by trial at
+    ``u``), with their distance to an arrival."""
     v = u.copy()
     v[j] += eps
     _, _, r1 = pb.evaluate(v, None)
@@ -86,8 +86,9 @@ def report(pb, block, u, args, arrivals, title: str) -> None:
               + ("  ROUGH" if row["rough"] else ""))
     rough = sorted((r for r in rows if r["rough"]), key=lambda r: -max(abs(r["plus"]), abs(r["minus"])))
     print(f"{len(rough)} of {len(rows)} entries change by more than {args.flag:g} on a side")
+    r0 = pb.evaluate(u, None)[2] if rough else None
     for row in rough[:args.explain]:
-        print(f"  {row['label']}: " + "; ".join(carriers(pb, u, row["entry"], args.eps, arrivals)))
+        print(f"  {row['label']}: " + "; ".join(carriers(pb, u, r0, row["entry"], args.eps, arrivals)))
 
 
 def main(argv=None) -> int:
